@@ -1,0 +1,92 @@
+# fruittrack default configuration (generated from src/fruittrack/config.py; defaults live in code).
+# Copy, edit and pass with --config FILE; single values with --set section.key=value.
+seed: 0
+dataset:
+  depth_min_m: 0.4
+  depth_max_m: 1.0
+  image_stride: 8
+  depth_scale: null
+  max_frames: -1
+segmentation:
+  method: masks
+  masks_dir: null
+  onnx:
+    model_path: null
+    conf_threshold: 0.5
+    iou_threshold: 0.7
+    max_det: 300
+    threads: 2
+    classes: []
+    prefetch_frames: 2
+  emulator:
+    recall: 0.5
+    false_positives_per_frame: 0.15
+    mask_morph_px: 2
+    box_jitter_px: 3.0
+    min_visible_px: 30
+    seed: 0
+  color:
+    min_saturation: 90
+    min_value: 60
+    min_area_px: 150
+    split_touching: true
+odometry:
+  mode: icp
+  voxel_size_m: 0.01
+  frame_voxel_size_m: 0.015
+  max_points_per_voxel: 5
+  local_map_radius_m: 3.0
+  initial_threshold_m: 2.0
+  min_motion_m: 0.01
+  max_iterations: 500
+  convergence_eps: 0.0001
+  max_correction_m: 0.25
+  max_correction_deg: 15.0
+  min_points: 50
+tracking:
+  method: centers3d
+  gate_m: 0.0707
+  update: overwrite
+  gate_px: 17.32
+  min_iou: 0.1
+mapping:
+  voxel_size_m: 0.01
+alignment:
+  stable_min_m: 0.0
+  stable_max_m: 1.2
+  up_axis: 2
+  global_registration: false
+  global_frames: 30
+  global_voxel_size_m: 0.02
+  ransac_max_iterations: 100000
+  ransac_confidence: 0.999
+  min_fitness: 0.3
+  max_rmse_m: 0.02
+association:
+  ref_gate_m: 0.2345
+  final_assignment: hungarian
+evaluation:
+  sphere_iou_threshold: 0.25
+  min_observations: 3
+  mot_threshold: 0.5
+simulation:
+  row_length_m: 4.0
+  plant_spacing_m: 0.5
+  fruits_per_plant: 4.0
+  second_row: true
+  second_row_distance_m: 1.6
+  camera_distance_m: 0.6
+  camera_height_m: 1.0
+  speed_mps: 0.2
+  fps: 15.0
+  width: 640
+  height: 480
+  focal_px: 615.0
+  portrait: false
+  noise: true
+  displacement_m: 0.03
+  harvest_fraction: 0.15
+  new_fraction: 0.15
+  growth_fraction: 0.1
+  start_offset_m: 0.03
+  start_offset_deg: 1.5

@@ -1,0 +1,336 @@
+"""The one typed configuration schema of fruittrack.
+
+Defaults live here, in code, with units in the names. A YAML file overrides them (``--config FILE``) and
+``--set section.key=value`` flags override the file. Only factories read this object: components take plain typed
+arguments. Where a default comes from seed 000 or its reference code it says so; see docs in README for how a user
+should set the thresholds that matter.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Optional, Union
+
+from .errors import ConfigError
+
+
+@dataclass
+class DatasetConfig:
+    # Sec. III-A/B: only the current row is of interest; the reference config keeps depth in (0.4, 1.0) m.
+    depth_min_m: float = 0.4
+    depth_max_m: float = 1.0
+    # Every 8th pixel row and column, as the reference's paper config (config/default.yaml, image_stride 8).
+    image_stride: int = 8
+    # None: take depth_scale from params.yaml, else 1000 (millimetres), as the reference.
+    depth_scale: Optional[float] = None
+    # -1: all frames.
+    max_frames: int = -1
+
+
+@dataclass
+class OnnxConfig:
+    model_path: Optional[str] = None
+    # The reference code hard-codes conf=0.5; Ultralytics' predict default is 0.25.
+    conf_threshold: float = 0.5
+    iou_threshold: float = 0.7
+    max_det: int = 300
+    threads: int = 2
+    # Class names to keep; empty keeps every class (the reference keeps every detection).
+    classes: list = field(default_factory=list)
+    # Read and preprocess the next frames in a background thread while the model runs.
+    prefetch_frames: int = 2
+
+
+@dataclass
+class EmulatorConfig:
+    """Ground truth degraded to a YOLO-like detector (seed 000 Table III: precision ~0.9, recall ~0.5)."""
+
+    recall: float = 0.5
+    false_positives_per_frame: float = 0.15
+    mask_morph_px: int = 2
+    box_jitter_px: float = 3.0
+    min_visible_px: int = 30
+    seed: int = 0
+
+
+@dataclass
+class ColorConfig:
+    """Classical colour-threshold segmenter (no model file); see segmentation/color.py for its limits."""
+
+    min_saturation: int = 90
+    min_value: int = 60
+    min_area_px: int = 150
+    split_touching: bool = True
+
+
+@dataclass
+class SegmentationConfig:
+    method: Literal["masks", "emulator", "color", "onnx"] = "masks"
+    # Folder of instance-id PNGs for ``masks`` (None: the sequence's instances_masks/).
+    masks_dir: Optional[str] = None
+    onnx: OnnxConfig = field(default_factory=OnnxConfig)
+    emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
+    color: ColorConfig = field(default_factory=ColorConfig)
+
+
+@dataclass
+class OdometryConfig:
+    # "icp": frame-to-local-map ICP (Sec. III-A); "given": poses.txt of the sequence (mapping-only mode).
+    mode: Literal["icp", "given"] = "icp"
+    # Reference: voxel_size = depth_max/100, frame downsampling 1.5 * voxel_size, 5 points per voxel.
+    voxel_size_m: float = 0.01
+    frame_voxel_size_m: float = 0.015
+    max_points_per_voxel: int = 5
+    # Reference: local_map_size = 3 * depth_max.
+    local_map_radius_m: float = 3.0
+    # KISS-ICP adaptive threshold (reference: initial_threshold 2.0, min_motion_th 0.01).
+    initial_threshold_m: float = 2.0
+    min_motion_m: float = 0.01
+    max_iterations: int = 500
+    convergence_eps: float = 1.0e-4
+    # A frame whose correction from the constant-velocity guess exceeds these is treated as failed.
+    max_correction_m: float = 0.25
+    max_correction_deg: float = 15.0
+    # A frame with fewer valid points than this keeps the guess.
+    min_points: int = 50
+
+
+@dataclass
+class TrackingConfig:
+    # centers3d: 3D nearest neighbour (seed 000); centers2d / iou: the paper's 2D baselines (Table III).
+    method: Literal["centers3d", "centers2d", "iou"] = "centers3d"
+    # Reference: instance_centers_th = 0.005 m^2 on squared distance, i.e. 0.0707 m.
+    gate_m: float = 0.0707
+    # overwrite: the stored centroid is replaced by the newest (Sec. III-B, Fig. 3); cma: running mean (seed 002 Eq. 7).
+    update: Literal["overwrite", "cma"] = "overwrite"
+    # Reference centers2d: squared pixel distance <= 300.
+    gate_px: float = 17.32
+    # Reference IoU method: box IoU >= 0.1.
+    min_iou: float = 0.1
+
+
+@dataclass
+class MappingConfig:
+    # Voxel edge of the labelled map (reference: depth_max / 100).
+    voxel_size_m: float = 0.01
+
+
+@dataclass
+class AlignmentConfig:
+    # Stable features (Sec. III-D): reference-map points in this band along the world up axis (plant bases, pots,
+    # pipes). The reference code uses z in [0.0, 1.2] m.
+    stable_min_m: float = 0.0
+    stable_max_m: float = 1.2
+    up_axis: int = 2
+    # Off: assume the current session starts where the reference started (the paper's assumption).
+    global_registration: bool = False
+    global_frames: int = 30
+    global_voxel_size_m: float = 0.02
+    ransac_max_iterations: int = 100000
+    ransac_confidence: float = 0.999
+    # Refuse an initial alignment below this ICP fitness or above this inlier RMSE.
+    min_fitness: float = 0.3
+    max_rmse_m: float = 0.02
+
+
+@dataclass
+class AssociationConfig:
+    # Reference: instance_centers_th + 0.05 = 0.055 m^2 on squared distance, i.e. 0.2345 m.
+    ref_gate_m: float = 0.2345
+    # hungarian: one-to-one assignment of whole tracks at the end of the session; greedy: the paper's per-frame rule.
+    final_assignment: Literal["hungarian", "greedy"] = "hungarian"
+
+
+@dataclass
+class EvaluationConfig:
+    # Seed 000 Sec. IV-B: predicted and ground-truth instances match when sphere IoU > 0.25.
+    sphere_iou_threshold: float = 0.25
+    # Seed 002: a fruit counts once it was observed N_min = 3 times.
+    min_observations: int = 3
+    # TrackEval CLEAR / Identity similarity threshold.
+    mot_threshold: float = 0.5
+
+
+@dataclass
+class SimulationConfig:
+    row_length_m: float = 4.0
+    plant_spacing_m: float = 0.5
+    fruits_per_plant: float = 4.0
+    second_row: bool = True
+    second_row_distance_m: float = 1.6
+    camera_distance_m: float = 0.6
+    camera_height_m: float = 1.0
+    speed_mps: float = 0.2
+    fps: float = 15.0
+    width: int = 640
+    height: int = 480
+    focal_px: float = 615.0
+    portrait: bool = False
+    noise: bool = True
+    # Between sessions: mean fruit displacement (seed 000 Table V: ~3-5 cm easy, ~17 cm for row 4).
+    displacement_m: float = 0.03
+    harvest_fraction: float = 0.15
+    new_fraction: float = 0.15
+    growth_fraction: float = 0.1
+    start_offset_m: float = 0.03
+    start_offset_deg: float = 1.5
+
+
+@dataclass
+class Config:
+    seed: int = 0
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    association: AssociationConfig = field(default_factory=AssociationConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
+
+
+# --------------------------------------------------------------------------------------------- loading
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(value, args[0], key)
+    if origin is Literal:
+        allowed = typing.get_args(tp)
+        if value not in allowed:
+            raise ConfigError(f"{key}: expected one of {', '.join(map(str, allowed))}, got {value!r}")
+        return value
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping of settings, got {value!r}")
+        return _build(tp, value, key)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return str(value)
+    if tp is list or origin is list:
+        if value is None:
+            return []
+        if not isinstance(value, list):
+            value = [value]
+        return list(value)
+    return value
+
+
+def _build(cls: type, data: dict, prefix: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        where = f" in section '{prefix}'" if prefix else ""
+        raise ConfigError(f"unknown setting{where}: {', '.join(sorted(map(str, unknown)))} "
+                          f"(known: {', '.join(sorted(names))})")
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else name
+        kwargs[name] = _coerce(value, hints[name], key)
+    default = cls()
+    for f in dataclasses.fields(cls):
+        if f.name not in kwargs:
+            kwargs[f.name] = getattr(default, f.name)
+        elif dataclasses.is_dataclass(hints[f.name]):
+            pass
+    return cls(**kwargs)
+
+
+def _merge(base: dict, override: dict) -> dict:
+    out = dict(base)
+    for k, v in override.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def to_dict(cfg: Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(data: dict) -> Config:
+    return _build(Config, _merge(to_dict(Config()), data or {}))
+
+
+def parse_set(item: str) -> dict:
+    """``section.key=value`` (value parsed as YAML) to a nested dict."""
+    import yaml
+
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected section.key=value")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set {item!r}: expected section.key=value")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    nested: Any = value
+    for part in reversed(key.split(".")):
+        nested = {part: nested}
+    return nested
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Defaults < YAML file < ``--set`` overrides."""
+    import yaml
+
+    from .errors import InputError
+
+    data: dict = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as e:
+            raise InputError(p, f"cannot read config file ({e.strerror})") from None
+        try:
+            loaded = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise InputError(p, f"expected a YAML mapping of config sections ({str(e).splitlines()[0]})") from None
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, dict):
+            raise InputError(p, "expected a YAML mapping of config sections")
+        try:
+            data = _merge(data, loaded)
+            from_dict(data)
+        except ConfigError as e:
+            raise ConfigError(f"{p}: {e}") from None
+    for item in overrides:
+        data = _merge(data, parse_set(item))
+    return from_dict(data)
+
+
+def dump_yaml(cfg: Config) -> str:
+    import yaml
+
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=False)
