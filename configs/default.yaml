@@ -49,6 +49,7 @@ tracking:
   update: overwrite
   gate_px: 17.32
   min_iou: 0.1
+  merge_fragments: true
 mapping:
   voxel_size_m: 0.01
 alignment:
@@ -69,24 +70,58 @@ evaluation:
   sphere_iou_threshold: 0.25
   min_observations: 3
   mot_threshold: 0.5
+  mot_similarity: box
+  duplicate_predictions: fp
+  align_maps_first_pose: true
+  rpe_segment_lengths_m:
+  - 1.0
+  - 2.0
+  - 5.0
+  - 10.0
+  - 20.0
+  rpe_step_frames: 10
+  trackeval_crosscheck: false
 simulation:
   row_length_m: 4.0
-  plant_spacing_m: 0.5
-  fruits_per_plant: 4.0
+  plant_spacing_m: 0.4
+  fruits_per_plant: 8.0
+  fruit_min_height_m: 0.3
+  fruit_max_height_m: 1.8
+  fruit_min_diameter_m: 0.06
+  fruit_max_diameter_m: 0.1
+  leaves_per_plant: 24
+  leaf_min_length_m: 0.1
+  leaf_max_length_m: 0.22
+  pot_height_m: 0.3
+  plant_height_m: 2.0
   second_row: true
   second_row_distance_m: 1.6
   camera_distance_m: 0.6
-  camera_height_m: 1.0
+  camera_height_m: 0.7
+  camera_pitch_deg: -20.0
   speed_mps: 0.2
   fps: 15.0
   width: 640
   height: 480
   focal_px: 615.0
   portrait: false
+  jitter_height_m: 0.005
+  jitter_lateral_m: 0.005
+  jitter_heading_deg: 0.5
   noise: true
+  depth_noise_base_m: 0.001
+  depth_noise_quadratic_per_m: 0.0025
+  depth_hole_fraction: 0.015
+  depth_edge_jump_m: 0.03
+  depth_edge_hole_probability: 0.6
+  depth_min_range_m: 0.2
+  depth_max_range_m: 6.0
+  color_noise_std: 3.0
   displacement_m: 0.03
   harvest_fraction: 0.15
   new_fraction: 0.15
   growth_fraction: 0.1
+  ripening_per_session: 0.3
   start_offset_m: 0.03
   start_offset_deg: 1.5
+  gt_map_voxel_size_m: 0.005

@@ -111,6 +111,9 @@ class TrackingConfig:
     gate_px: float = 17.32
     # Reference IoU method: box IoU >= 0.1.
     min_iou: float = 0.1
+    # After the session, join tracks of one fruit seen in two stretches (centroids within gate_m, never seen in
+    # the same frame), e.g. when it was hidden by a leaf and its centroid moved more than the gate meanwhile.
+    merge_fragments: bool = True
 
 
 @dataclass
@@ -153,31 +156,88 @@ class EvaluationConfig:
     min_observations: int = 3
     # TrackEval CLEAR / Identity similarity threshold.
     mot_threshold: float = 0.5
+    # Per-frame similarity of HOTA/CLEAR/Identity: IoU of the masks' bounding boxes ("box", TrackEval's
+    # MotChallenge2DBox) or of the masks themselves ("mask").
+    mot_similarity: Literal["box", "mask"] = "box"
+    # A second prediction on a GT fruit already matched in the same frame: "fp" counts it as a false positive
+    # (an extra instance); "ignore" drops it silently, as the reference code does.
+    duplicate_predictions: Literal["fp", "ignore"] = "fp"
+    # Table I: move the predicted maps into the GT world frame by the first poses (gt_0 * pred_0^-1, the reference
+    # session's for both maps of a pair) before matching spheres; needs gt_poses.txt. Off: compare maps as stored.
+    align_maps_first_pose: bool = True
+    # KITTI-style RPE: segment lengths along the GT path (the reference uses 1, 5, 10, 20 m on 34 m rows) and the
+    # step between segment starts in frames (reference: 10). Lengths longer than the path are left out.
+    rpe_segment_lengths_m: list = field(default_factory=lambda: [1.0, 2.0, 5.0, 10.0, 20.0])
+    rpe_step_frames: int = 10
+    # Also run TrackEval (when importable) on the exported MOTChallenge files; its figures go to metrics.json.
+    trackeval_crosscheck: bool = False
 
 
 @dataclass
 class SimulationConfig:
+    """Synthetic glasshouse row (fruittrack simulate; see simulation/__init__.py for frames and conventions).
+
+    Scene frame: x along the row, z up, floor at z = 0; the camera starts at x = 0, y = 0 and looks toward +y at
+    the row of plants standing at y = camera_distance_m (the robot's left side).
+    """
+
+    # --- the row (seed 000 Sec. IV-A: sweet peppers in a glasshouse)
     row_length_m: float = 4.0
-    plant_spacing_m: float = 0.5
-    fruits_per_plant: float = 4.0
+    plant_spacing_m: float = 0.4
+    fruits_per_plant: float = 8.0
+    fruit_min_height_m: float = 0.3
+    fruit_max_height_m: float = 1.8
+    fruit_min_diameter_m: float = 0.06
+    fruit_max_diameter_m: float = 0.10
+    leaves_per_plant: int = 24
+    leaf_min_length_m: float = 0.10
+    leaf_max_length_m: float = 0.22
+    pot_height_m: float = 0.3
+    plant_height_m: float = 2.0
+    # A second row behind the first, beyond the 0.4-1.0 m depth gate, with its own fruits.
     second_row: bool = True
     second_row_distance_m: float = 1.6
+    # --- the camera (RealSense D435i-like colour stream, side view, mounted on a robot moving along the row)
     camera_distance_m: float = 0.6
-    camera_height_m: float = 1.0
+    camera_height_m: float = 0.7
+    # Negative looks down (sees the pots and the lower fruit zone).
+    camera_pitch_deg: float = -20.0
     speed_mps: float = 0.2
     fps: float = 15.0
     width: int = 640
     height: int = 480
     focal_px: float = 615.0
+    # Camera rotated 90 deg about its optical axis (image height x width swapped).
     portrait: bool = False
+    # Smooth trajectory jitter (amplitudes): height, lateral, heading.
+    jitter_height_m: float = 0.005
+    jitter_lateral_m: float = 0.005
+    jitter_heading_deg: float = 0.5
+    # --- sensor noise (off: exact depth, no holes, no colour noise)
     noise: bool = True
-    # Between sessions: mean fruit displacement (seed 000 Table V: ~3-5 cm easy, ~17 cm for row 4).
+    # Depth sigma = depth_noise_base_m + depth_noise_quadratic_per_m * z^2 (z = depth in metres).
+    depth_noise_base_m: float = 0.001
+    depth_noise_quadratic_per_m: float = 0.0025
+    # Random invalid pixels, and invalid pixels at depth jumps larger than depth_edge_jump_m (with this probability).
+    depth_hole_fraction: float = 0.015
+    depth_edge_jump_m: float = 0.03
+    depth_edge_hole_probability: float = 0.6
+    depth_min_range_m: float = 0.2
+    depth_max_range_m: float = 6.0
+    color_noise_std: float = 3.0
+    # --- between sessions: mean fruit displacement (seed 000 Table V: ~3-5 cm easy, ~17 cm for row 4)
     displacement_m: float = 0.03
     harvest_fraction: float = 0.15
     new_fraction: float = 0.15
+    # Mean relative growth of a fruit's size per session.
     growth_fraction: float = 0.1
+    # Mean ripening per session (ripeness 0 green .. 1 final colour).
+    ripening_per_session: float = 0.3
+    # The robot's start differs between sessions by this translation and heading.
     start_offset_m: float = 0.03
     start_offset_deg: float = 1.5
+    # Voxel size of gt_map.ply (points on the visible surfaces inside the dataset depth gate).
+    gt_map_voxel_size_m: float = 0.005
 
 
 @dataclass

@@ -80,3 +80,18 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> np.nd
     T[:3, :3] = s * R
     T[:3, 3] = mu_d - s * R @ mu_s
     return T
+
+
+def depth_to_points(depth_m: np.ndarray, K: np.ndarray, T_base_from_cam: np.ndarray, stride: int = 1,
+                    depth_min_m: float = 0.0, depth_max_m: float = np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Back-project every ``stride``-th pixel whose depth lies strictly inside (depth_min_m, depth_max_m).
+
+    Returns ``points_base (N,3)``, and the pixel rows ``v (N,)`` and columns ``u (N,)`` they came from, so colours
+    and labels can be gathered with ``image[v, u]``. The gate is exclusive as in the reference (Mapping.cpp).
+    """
+    sub = depth_m[::stride, ::stride]
+    valid = (sub > depth_min_m) & (sub < depth_max_m) & np.isfinite(sub)
+    vs, us = np.nonzero(valid)
+    vs, us = vs * stride, us * stride
+    pts_cam = backproject(us.astype(np.float64), vs.astype(np.float64), depth_m[vs, us], K)
+    return transform(T_base_from_cam, pts_cam), vs, us

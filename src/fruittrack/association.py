@@ -1,0 +1,142 @@
+"""Inter-session association (seed 000 Sec. III-E): give the fruits of a later session their reference ids.
+
+Two rules, selected by ``association.final_assignment``:
+
+- ``greedy``, the paper's rule per frame: a detection's centroid first searches the reference fruits within the
+  wide gate (one detection per reference fruit per frame), else the fruits new in this session within the
+  intra-session gate, else it founds a new fruit with an id above every reference id. Matched centroids are
+  overwritten. (The reference code's index bug, which hands new fruits reference ids, is not reproduced.)
+- ``hungarian`` (default): the current session is tracked on its own (Sec. III-B), and at the end of the session
+  whole tracks are assigned one-to-one to reference fruits by minimum total centroid distance within the wide gate
+  (Kuhn's Hungarian method), so no reference id can end up on two fruits; fragments of one fruit (never seen in the
+  same frame, centroids within the intra-session gate) share an id.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .tracking import (Centers3DTracker, FrameObservations, TrackBook, greedy_one_to_one, merge_fragments,
+                       pairwise_distances)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class AssociationResult:
+    lut: dict  # provisional id -> final id
+    final_ids: np.ndarray  # (M,) ids of the current session's fruits
+    status: dict  # final id -> "matched" | "new"
+    missing_ref_ids: np.ndarray  # reference ids not found in this session
+    fruit_tracks: dict  # final id -> list of Track objects
+
+
+def hungarian_gated(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
+    """One-to-one pairs with cost <= gate: the most pairs, then the least total cost."""
+    from scipy.optimize import linear_sum_assignment
+
+    if cost.size == 0:
+        return []
+    feasible = cost <= gate
+    big = 1.0 + float(np.where(feasible, cost, 0).sum()) * 2 + gate * cost.shape[0]
+    r, c = linear_sum_assignment(np.where(feasible, cost, big))
+    return [(int(i), int(j)) for i, j in zip(r, c) if feasible[i, j]]
+
+
+class InterSessionAssociator:
+    """Per-frame ``step`` like the intra-session trackers; ``finish`` gives the final ids."""
+
+    def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, ref_gate_m: float, gate_m: float,
+                 update: str = "overwrite", final_assignment: str = "hungarian", merge: bool = True):
+        if final_assignment not in ("hungarian", "greedy"):
+            raise ValueError(f"unknown final assignment {final_assignment!r}")
+        self.ref_ids = np.asarray(ref_ids, np.int64)
+        self.ref_centroids = np.asarray(ref_centroids, np.float64).reshape(-1, 3)
+        self.ref_gate_m, self.gate_m = ref_gate_m, gate_m
+        self.mode = final_assignment
+        self.merge = merge
+        self.first_new_id = int(self.ref_ids.max()) + 1 if len(self.ref_ids) else 1
+        if self.mode == "hungarian":
+            self.session = Centers3DTracker(gate_m, update)
+        else:
+            self._ref_db = self.ref_centroids.copy()
+            self._ref_book = TrackBook(update)  # observations of reference fruits, keyed by reference id
+            self._new = TrackBook(update, first_id=self.first_new_id)
+
+    # ------------------------------------------------------------------ per frame
+
+    def step(self, obs: FrameObservations) -> np.ndarray:
+        if self.mode == "hungarian":
+            return self.session.step(obs)
+        return self._step_greedy(obs)
+
+    def _step_greedy(self, obs: FrameObservations) -> np.ndarray:
+        ids = np.zeros(len(obs), np.int64)
+        pairs = greedy_one_to_one(pairwise_distances(obs.centroids_world, self._ref_db), self.ref_gate_m)
+        for r, c in pairs:
+            rid = int(self.ref_ids[c])
+            self._ref_db[c] = obs.centroids_world[r]
+            args = (obs.frame_index, obs.centroids_world[r], obs.diameters_m[r], not obs.touches_border[r])
+            if rid not in self._ref_book.tracks:
+                self._ref_book.tracks[rid] = _empty_track(rid, obs.centroids_world[r], obs.frame_index)
+            self._ref_book.observe(rid, *args)
+            ids[r] = rid
+        rest = np.array(sorted(set(range(len(obs))) - {r for r, _ in pairs}), dtype=np.int64)
+        new_ids = self._new.ids()
+        pairs2 = greedy_one_to_one(pairwise_distances(obs.centroids_world[rest], self._new.centroids(new_ids)),
+                                   self.gate_m)
+        matched = {int(rest[r]): int(new_ids[c]) for r, c in pairs2}
+        for k in rest:
+            args = (obs.frame_index, obs.centroids_world[k], obs.diameters_m[k], not obs.touches_border[k])
+            if int(k) in matched:
+                ids[k] = matched[int(k)]
+                self._new.observe(ids[k], *args)
+            else:
+                ids[k] = self._new.new(*args)
+        return ids
+
+    # ------------------------------------------------------------------ end of session
+
+    def finish(self) -> AssociationResult:
+        if self.mode == "greedy":
+            tracks = {**self._ref_book.tracks, **self._new.tracks}
+            status = {tid: ("matched" if tid < self.first_new_id else "new") for tid in tracks}
+            return self._result({}, {tid: [t] for tid, t in tracks.items()}, status)
+
+        tracks = list(self.session.book.tracks.values())
+        cents = np.array([t.robust_centroid() for t in tracks]).reshape(-1, 3)
+        pairs = hungarian_gated(pairwise_distances(cents, self.ref_centroids), self.ref_gate_m)
+        anchors = {tracks[r].id: int(self.ref_ids[c]) for r, c in pairs}
+        joins = merge_fragments(tracks, self.gate_m, anchors) if self.merge else {}
+        # every group of joined tracks takes the anchor's reference id, or a new id above all reference ids
+        root = {t.id: joins.get(t.id, t.id) for t in tracks}
+        group_anchor: dict[int, int] = {}
+        for tid, rid in anchors.items():
+            group_anchor.setdefault(root[tid], rid)
+        lut, status, fruit_tracks = {}, {}, {}
+        next_new = self.first_new_id
+        for t in sorted(tracks, key=lambda t: (t.first_frame, t.id)):
+            g = root[t.id]
+            if g not in group_anchor:
+                group_anchor[g] = next_new
+                next_new += 1
+            fid = group_anchor[g]
+            lut[t.id] = fid
+            status[fid] = "matched" if fid < self.first_new_id else "new"
+            fruit_tracks.setdefault(fid, []).append(t)
+        return self._result(lut, fruit_tracks, status)
+
+    def _result(self, lut: dict, fruit_tracks: dict, status: dict) -> AssociationResult:
+        found = {fid for fid, s in status.items() if s == "matched"}
+        missing = np.array([i for i in self.ref_ids if int(i) not in found], dtype=np.int64)
+        final = np.array(sorted(fruit_tracks), dtype=np.int64)
+        return AssociationResult(lut, final, status, missing, fruit_tracks)
+
+
+def _empty_track(tid: int, centroid: np.ndarray, frame: int):
+    from .tracking import Track
+
+    return Track(tid, np.array(centroid, dtype=np.float64), first_frame=frame)

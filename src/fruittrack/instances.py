@@ -1,0 +1,67 @@
+"""From detections to fruit observations in 3D (seed 000 Sec. III-B).
+
+Rules, in the paper's order:
+1. depth gate: an instance is kept only if the mean depth of its mask (valid pixels) lies inside the gate, so
+   fruits of the rows behind are dropped;
+2. centroid: the bounding-box centre pixel back-projected with its depth; where that pixel has no valid depth or
+   is not on the mask (a leaf in front, a hole), the mask's median depth is used instead;
+3. size: the box's larger side at the fruit's depth, corrected for the sphere's front surface being nearer than
+   its centre (d = w z / (f - w/2)).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import backproject, transform
+from .segmentation.base import Detections
+from .tracking import FrameObservations
+
+
+def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_world_from_cam: np.ndarray,
+                      frame_index: int, depth_min_m: float, depth_max_m: float,
+                      border_px: int = 2) -> tuple[FrameObservations, np.ndarray]:
+    """Detections of one frame -> (observations of the kept instances, indices of the kept detections)."""
+    h, w = depth_m.shape
+    keep, cents, diams, border = [], [], [], []
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    for k in range(len(det)):
+        m = det.masks[k]
+        d = depth_m[m]
+        d = d[(d > 0) & np.isfinite(d)]
+        if len(d) == 0:
+            continue
+        mean_d = float(d.mean())
+        if not (depth_min_m < mean_d < depth_max_m):
+            continue
+        x1, y1, x2, y2 = det.boxes_xyxy[k]
+        u = int(np.clip(np.floor((x1 + x2) / 2), 0, w - 1))
+        v = int(np.clip(np.floor((y1 + y2) / 2), 0, h - 1))
+        z = float(depth_m[v, u])
+        if not (m[v, u] and depth_min_m < z < depth_max_m):
+            z = float(np.median(d))
+        p_cam = backproject(np.array([float(u)]), np.array([float(v)]), np.array([z]), K)[0]
+        side = float(max(x2 - x1, y2 - y1))
+        keep.append(k)
+        cents.append(transform(T_world_from_cam, p_cam[None])[0])
+        diams.append(side * z / max(f - side / 2, 1.0))
+        border.append(x1 <= border_px or y1 <= border_px or x2 >= w - border_px or y2 >= h - border_px)
+    keep_idx = np.array(keep, dtype=np.int64)
+    obs = FrameObservations(
+        frame_index,
+        np.array(cents, dtype=np.float64).reshape(-1, 3),
+        det.boxes_xyxy[keep_idx].reshape(-1, 4),
+        det.masks[keep_idx],
+        np.array(diams, dtype=np.float64),
+        np.array(border, dtype=bool),
+    )
+    return obs, keep_idx
+
+
+def paint_labels(masks: np.ndarray, ids: np.ndarray, scores: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
+    """Instance-id image (H,W) int64: where masks overlap, the more confident detection wins."""
+    out = np.zeros(shape, np.int64)
+    order = np.argsort(scores, kind="stable") if scores is not None and len(scores) else range(len(ids))
+    for k in order:
+        out[masks[k]] = ids[k]
+    return out

@@ -1,0 +1,167 @@
+"""The output folder of ``map`` and ``associate``: fixed file names that other tools and tests read.
+
+- ``map.ply``: xyz float32, red/green/blue uchar, ``int instance_id`` (0 = background) per point.
+- ``map.npz``: ``points (N,3) float32``, ``colors (N,3) uint8``, ``labels (N,) int32``, ``poses (F,4,4)``
+  world_from_base, ``fruit_ids (M,) int32``, ``fruit_centroids (M,3)``, ``stems (F,)``.
+- ``poses.txt`` (KITTI), ``fruits.csv`` (``id,x,y,z,n_observations,first_frame,last_frame,diameter_m``).
+- ``masks/<stem>.png``: uint16 tracked ids per frame (0 = background), written by the pipeline.
+- ``config.yaml`` (resolved), ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io as _io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError, OutputError
+from .io import format_kitti_poses
+
+FRUITS_HEADER = ["id", "x", "y", "z", "n_observations", "first_frame", "last_frame", "diameter_m"]
+BACKGROUND_ID = 0
+
+
+@dataclass
+class FruitTable:
+    ids: np.ndarray  # (M,) int
+    centroids: np.ndarray  # (M,3) world
+    n_observations: np.ndarray  # (M,)
+    first_frame: np.ndarray  # (M,)
+    last_frame: np.ndarray  # (M,)
+    diameter_m: np.ndarray  # (M,)
+
+    @staticmethod
+    def empty() -> "FruitTable":
+        z = np.zeros(0, np.int64)
+        return FruitTable(z.copy(), np.zeros((0, 3)), z.copy(), z.copy(), z.copy(), np.zeros(0))
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def to_csv(self) -> str:
+        buf = _io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(FRUITS_HEADER)
+        for k in range(len(self.ids)):
+            x, y, z = self.centroids[k]
+            w.writerow([int(self.ids[k]), f"{x:.6f}", f"{y:.6f}", f"{z:.6f}", int(self.n_observations[k]),
+                        int(self.first_frame[k]), int(self.last_frame[k]), f"{self.diameter_m[k]:.6f}"])
+        return buf.getvalue()
+
+
+def read_fruits_csv(path: Path) -> FruitTable:
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as e:
+        raise InputError(path, f"cannot read ({e.strerror}); expected fruits.csv") from None
+    try:
+        return FruitTable(
+            np.array([int(r["id"]) for r in rows], np.int64),
+            np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in rows]).reshape(-1, 3),
+            np.array([int(r["n_observations"]) for r in rows], np.int64),
+            np.array([int(r["first_frame"]) for r in rows], np.int64),
+            np.array([int(r["last_frame"]) for r in rows], np.int64),
+            np.array([float(r["diameter_m"]) for r in rows]),
+        )
+    except (KeyError, ValueError, TypeError):
+        raise InputError(path, f"expected a CSV with header {','.join(FRUITS_HEADER)}") from None
+
+
+@dataclass
+class MapProducts:
+    points: np.ndarray  # (N,3) world
+    colors: np.ndarray  # (N,3) uint8
+    labels: np.ndarray  # (N,) int, 0 = background
+    poses: np.ndarray  # (F,4,4) world_from_base
+    stems: list
+    fruits: FruitTable
+    extra: dict = field(default_factory=dict)  # more arrays for map.npz
+
+
+def write_labelled_ply(path: Path, points: np.ndarray, colors: np.ndarray, labels: np.ndarray) -> None:
+    """Binary PLY with ``int instance_id`` through Open3D's tensor API (formats_and_metrics.md, Sec. 3)."""
+    import open3d as o3d
+
+    if labels.size and (labels.max() > np.iinfo(np.int32).max or labels.min() < np.iinfo(np.int32).min):
+        raise OutputError(f"{path}: instance ids do not fit int32")
+    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32)))
+    pcd.point.colors = o3d.core.Tensor(np.ascontiguousarray(colors, dtype=np.uint8))
+    pcd.point["instance_id"] = o3d.core.Tensor(np.ascontiguousarray(labels, dtype=np.int32).reshape(-1, 1))
+    if not o3d.t.io.write_point_cloud(str(path), pcd, write_ascii=False):
+        raise OutputError(f"{path}: Open3D could not write the PLY file")
+
+
+def read_labelled_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    import open3d as o3d
+
+    if not Path(path).is_file():
+        raise InputError(path, "missing; expected a PLY point cloud")
+    pcd = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in pcd.point:
+        raise InputError(path, "expected a PLY point cloud with x, y, z")
+    pts = pcd.point.positions.numpy().astype(np.float64)
+    cols = pcd.point.colors.numpy() if "colors" in pcd.point else np.zeros((len(pts), 3), np.uint8)
+    if "instance_id" not in pcd.point:
+        raise InputError(path, "expected a per-point 'int instance_id' property")
+    return pts, cols, pcd.point["instance_id"].numpy().reshape(-1).astype(np.int64)
+
+
+def write_map_products(folder: Path, products: MapProducts) -> None:
+    p = products
+    write_labelled_ply(folder / "map.ply", p.points, p.colors, p.labels)
+    np.savez_compressed(
+        folder / "map.npz",
+        points=p.points.astype(np.float32),
+        colors=p.colors.astype(np.uint8),
+        labels=p.labels.astype(np.int32),
+        poses=p.poses.astype(np.float64),
+        stems=np.array(p.stems, dtype=str),
+        fruit_ids=p.fruits.ids.astype(np.int32),
+        fruit_centroids=p.fruits.centroids.astype(np.float64),
+        **p.extra,
+    )
+    (folder / "poses.txt").write_text(format_kitti_poses(p.poses))
+    (folder / "fruits.csv").write_text(p.fruits.to_csv())
+
+
+@dataclass
+class MapOutput:
+    """A finished ``map``/``associate`` output folder, read back."""
+
+    root: Path
+    points: np.ndarray
+    colors: np.ndarray
+    labels: np.ndarray
+    poses: np.ndarray
+    stems: list
+    fruits: FruitTable
+    npz: dict
+
+    @property
+    def masks_dir(self) -> Path:
+        return self.root / "masks"
+
+    def summary(self) -> dict:
+        p = self.root / "summary.json"
+        return json.loads(p.read_text()) if p.is_file() else {}
+
+
+def read_map_output(folder: str | Path) -> MapOutput:
+    folder = Path(folder)
+    npz_path = folder / "map.npz"
+    if not npz_path.is_file():
+        raise InputError(npz_path, "missing; expected the output folder of 'fruittrack map' or 'associate'")
+    try:
+        with np.load(npz_path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        points, colors, labels, poses = data["points"], data["colors"], data["labels"], data["poses"]
+    except (OSError, ValueError, KeyError) as e:
+        raise InputError(npz_path, f"expected map.npz with points, colors, labels, poses ({e})") from None
+    fruits = read_fruits_csv(folder / "fruits.csv")
+    stems = [str(s) for s in data.get("stems", np.array([], str))]
+    return MapOutput(folder, points.astype(np.float64), colors, labels.astype(np.int64), poses, stems, fruits, data)

@@ -1,0 +1,369 @@
+"""The pipelines: compose the stages into ``map`` (one session, seed 000 Sec. III-A to III-C) and ``associate``
+(a later session on a reference map, Sec. III-D to III-F). Each run writes one output folder atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .config import Config, dump_yaml
+from .errors import AlignmentError, InputError
+from .geometry import depth_to_points, invert, transform
+from .instances import observe_instances, paint_labels
+from .io import Sequence, atomic_output_dir, read_label_png, write_label_png
+from .mapping import VoxelLabelMap
+from .outputs import FruitTable, MapProducts, read_map_output, write_map_products
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[int, int], None] | None
+
+
+class StageTimer:
+    def __init__(self):
+        self.total_s: dict[str, float] = defaultdict(float)
+
+    def __call__(self, stage: str):
+        timer = self
+
+        class _T:
+            def __enter__(self_inner):
+                self_inner.t0 = time.perf_counter()
+
+            def __exit__(self_inner, *exc):
+                timer.total_s[stage] += time.perf_counter() - self_inner.t0
+
+        return _T()
+
+    def ms_per_frame(self, frames: int) -> dict:
+        return {k: round(1000 * v / max(frames, 1), 3) for k, v in self.total_s.items()}
+
+
+@dataclass
+class RunResult:
+    out: Path
+    frames: int
+    fruits: int
+    seconds: float
+    stage_ms: dict
+    odometry_failures: int = 0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+    def summary_line(self) -> str:
+        s = (f"{self.frames} frames, {self.fruits} fruits, {self.fps:.1f} frames/s -> {self.out}")
+        for k, v in self.extra.items():
+            if isinstance(v, (int, float, str)):
+                s += f"; {k} {v}"
+        return s
+
+    def summary(self) -> dict:
+        return {"frames": self.frames, "fruits": self.fruits, "seconds": round(self.seconds, 3),
+                "fps": round(self.fps, 3), "stage_ms": self.stage_ms, "odometry_failures": self.odometry_failures,
+                **self.extra}
+
+
+@dataclass
+class SessionRun:
+    poses: np.ndarray  # (F,4,4) world_from_base
+    voxel_map: VoxelLabelMap
+    frame_ids: list  # per frame: provisional ids present in its mask
+    timer: StageTimer
+    odometry_failures: int
+    seconds: float
+
+
+def _make_odometry(cfg: Config, T_init: np.ndarray):
+    from .odometry import make_odometry
+
+    return make_odometry(cfg, T_init)
+
+
+def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_from_base0: np.ndarray,
+                static_points_world: np.ndarray | None = None, progress: Progress = None,
+                on_first_frame: Callable | None = None) -> SessionRun:
+    """Per frame: segment, estimate the pose, compute fruit centroids, give ids, integrate into the voxel map.
+
+    Poses come from ICP against the local map (Sec. III-A) or from poses.txt (``odometry.mode: given``). The ICP
+    pose, not the pre-ICP guess of the reference code, places the centroids: it is the better estimate.
+    """
+    from .segmentation import make_segmenter
+
+    d = cfg.dataset
+    cam = seq.camera
+    segmenter = make_segmenter(cfg.segmentation, seq)
+    given = cfg.odometry.mode == "given"
+    if given:
+        if seq.poses is None:
+            raise InputError(seq.root / "poses.txt", "missing; odometry.mode 'given' needs one pose per frame")
+        T_align = T_world_from_base0 @ invert(seq.poses[0])
+        odometry = None
+    else:
+        odometry = _make_odometry(cfg, T_world_from_base0)
+        if static_points_world is not None and len(static_points_world):
+            odometry.add_static_points(static_points_world)
+    vmap = VoxelLabelMap(cfg.mapping.voxel_size_m)
+    timer = StageTimer()
+    poses, frame_ids, failures = [], [], 0
+    masks_out.mkdir(parents=True, exist_ok=True)
+    n = len(seq)
+    t_start = time.perf_counter()
+    for i in range(n):
+        with timer("read"):
+            frame = seq.frame(i)
+        with timer("segmentation"):
+            det = segmenter(frame)
+        with timer("points"):
+            pts_base, vs, us = depth_to_points(frame.depth_m, cam.K, cam.T_base_from_cam, d.image_stride,
+                                               d.depth_min_m, d.depth_max_m)
+        with timer("odometry"):
+            if given:
+                T = T_align @ seq.poses[i]
+            else:
+                res = odometry.register_frame(pts_base)
+                T = res.T_world_from_base
+                failures += 0 if res.ok else 1
+        poses.append(T)
+        if i == 0 and on_first_frame is not None:
+            on_first_frame(transform(T, pts_base))
+        with timer("tracking"):
+            obs, keep = observe_instances(det, frame.depth_m, cam.K, T @ cam.T_base_from_cam, i, d.depth_min_m,
+                                          d.depth_max_m)
+            ids = tracker.step(obs)
+            labels_img = paint_labels(obs.masks, ids, det.scores[keep], frame.depth_m.shape)
+        with timer("mapping"):
+            vmap.integrate(transform(T, pts_base), frame.rgb[vs, us], labels_img[vs, us])
+        with timer("write"):
+            write_label_png(masks_out / f"{frame.stem}.png", labels_img)
+        frame_ids.append(np.unique(ids))
+        if progress:
+            progress(i + 1, n)
+    return SessionRun(np.array(poses).reshape(-1, 4, 4), vmap, frame_ids, timer, failures,
+                      time.perf_counter() - t_start)
+
+
+def _relabel_outputs(run: SessionRun, lut: dict, seq: Sequence, masks_out: Path) -> None:
+    """Apply end-of-session id changes to the voxel map and to every mask that holds a changed id."""
+    lut = {int(k): int(v) for k, v in lut.items() if int(k) != int(v)}
+    if not lut:
+        return
+    run.voxel_map.relabel(lut)
+    src = np.fromiter(lut.keys(), np.int64)
+    dst = np.fromiter(lut.values(), np.int64)
+    order = np.argsort(src)
+    src, dst = src[order], dst[order]
+    for i, ids in enumerate(run.frame_ids):
+        if not np.isin(ids, src).any():
+            continue
+        path = masks_out / f"{seq.stems[i]}.png"
+        img = read_label_png(path).astype(np.int64)
+        pos = np.clip(np.searchsorted(src, img), 0, len(src) - 1)
+        write_label_png(path, np.where(src[pos] == img, dst[pos], img))
+
+
+def _fruit_table(groups: dict) -> FruitTable:
+    """One row per final fruit id from the tracks that carry it."""
+    ids = sorted(groups)
+    if not ids:
+        return FruitTable.empty()
+    rows = []
+    for fid in ids:
+        tracks = groups[fid]
+        obs = np.concatenate([np.asarray(t.observations) for t in tracks])
+        diam = np.concatenate([np.asarray(t.diameters) for t in tracks])
+        full = np.concatenate([np.asarray(t.complete_view) for t in tracks])
+        ok = np.isfinite(diam) & (full if (full & np.isfinite(diam)).any() else True)
+        rows.append((fid, np.median(obs, axis=0), len(obs), min(t.first_frame for t in tracks),
+                     max(t.last_frame for t in tracks), float(np.median(diam[ok])) if ok.any() else float("nan")))
+    return FruitTable(np.array([r[0] for r in rows], np.int64), np.array([r[1] for r in rows]),
+                      np.array([r[2] for r in rows], np.int64), np.array([r[3] for r in rows], np.int64),
+                      np.array([r[4] for r in rows], np.int64), np.array([r[5] for r in rows]))
+
+
+def _open_sequence(path: Path, cfg: Config) -> Sequence:
+    return Sequence(path, cfg.dataset.depth_scale, cfg.dataset.max_frames)
+
+
+def _finish_outputs(stage: Path, run: SessionRun, seq: Sequence, fruits: FruitTable, cfg: Config,
+                    result_extra: dict, out: Path, picture: bool = True) -> RunResult:
+    points, colors, labels = run.voxel_map.extract()
+    if len(fruits) == 0:
+        log.warning("%s: no fruit was found in any frame; writing an empty map", seq.root)
+    with run.timer("outputs"):
+        write_map_products(stage, MapProducts(points, colors, labels, run.poses, list(seq.stems), fruits))
+        (stage / "config.yaml").write_text(dump_yaml(cfg))
+        if picture:
+            from .io import write_png
+            from .visualize import View, render_map
+
+            view = View.from_poses(run.poses @ seq.camera.T_base_from_cam)
+            write_png(stage / "map.png", render_map(points, labels, view, colors))
+    result = RunResult(out, len(seq), len(fruits), run.seconds, run.timer.ms_per_frame(len(seq)),
+                       run.odometry_failures, result_extra)
+    (stage / "summary.json").write_text(json.dumps(result.summary(), indent=2) + "\n")
+    return result
+
+
+def run_map(seq_dir: Path, out: Path, cfg: Config, overwrite: bool = False, progress: Progress = None) -> RunResult:
+    """``fruittrack map``: one session to an instance-labelled map (Sec. III-A to III-C)."""
+    from .tracking import merge_fragments, make_tracker
+
+    seq = _open_sequence(Path(seq_dir), cfg)
+    _refuse_inside(seq.root, Path(out))
+    tracker = make_tracker(cfg.tracking)
+    with atomic_output_dir(out, overwrite) as stage:
+        run = run_session(seq, stage / "masks", cfg, tracker, np.eye(4), progress=progress)
+        tracks = list(tracker.book.tracks.values())
+        with run.timer("finalize"):
+            lut = merge_fragments(tracks, cfg.tracking.gate_m) if cfg.tracking.merge_fragments else {}
+            _relabel_outputs(run, lut, seq, stage / "masks")
+        groups: dict = defaultdict(list)
+        for t in tracks:
+            groups[lut.get(t.id, t.id)].append(t)
+        extra = {"tracks_joined": len(lut)}
+        result = _finish_outputs(stage, run, seq, _fruit_table(groups), cfg, extra, Path(out))
+    return result
+
+
+def _refuse_inside(seq_root: Path, out: Path) -> None:
+    try:
+        if out.resolve() == seq_root.resolve():
+            raise InputError(out, "is the input sequence folder; choose a separate output folder")
+    except OSError:
+        pass
+
+
+# ------------------------------------------------------------------------------------------------ associate
+
+
+def _initial_alignment(ref_points: np.ndarray, seq: Sequence, cfg: Config, ref_T0: np.ndarray) -> tuple[np.ndarray, dict]:
+    """T_ref_from_cur: the pose of the current session's world frame in the reference world frame.
+
+    Default: the paper's assumption that both sessions start at the same pose. With global registration, the
+    current session's first frames are mapped on their own and registered to the stable reference features.
+    """
+    a = cfg.alignment
+    if not a.global_registration:
+        return ref_T0.copy(), {"method": "same_start"}
+    from .alignment import global_register, stable_mask
+
+    d = cfg.dataset
+    odo = _make_odometry(cfg, np.eye(4))
+    clouds = []
+    for i in range(min(a.global_frames, len(seq))):
+        depth = seq.read_depth(i)
+        pts, _, _ = depth_to_points(depth, seq.camera.K, seq.camera.T_base_from_cam, d.image_stride,
+                                    d.depth_min_m, d.depth_max_m)
+        res = odo.register_frame(pts)
+        clouds.append(transform(res.T_world_from_base, pts))
+    src = np.concatenate(clouds) if clouds else np.zeros((0, 3))
+    margin = 0.1  # the bands of the two sessions differ by the start offset's tilt
+    src = src[stable_mask(src, a.up_axis, a.stable_min_m - margin, a.stable_max_m + margin)]
+    tgt = ref_points[stable_mask(ref_points, a.up_axis, a.stable_min_m, a.stable_max_m)]
+    res = global_register(src, tgt, voxel_size_m=a.global_voxel_size_m, max_iterations=a.ransac_max_iterations,
+                          confidence=a.ransac_confidence, min_fitness=a.min_fitness, max_rmse_m=a.max_rmse_m,
+                          seed=cfg.seed)
+    log.info("global registration: fitness %.3f, inlier RMSE %.4f m", res.fitness, res.rmse_m)
+    return res.T_target_from_source, {"method": "global", "fitness": round(float(res.fitness), 4),
+                                      "rmse_m": round(float(res.rmse_m), 5)}
+
+
+def check_alignment(points_world: np.ndarray, ref_tree, max_dist_m: float, min_fitness: float,
+                    where: Path) -> float:
+    """Fraction of the current first frame's points that land on the reference map; refuse if too low."""
+    if len(points_world) == 0:
+        return 0.0
+    dist, _ = ref_tree.query(points_world, distance_upper_bound=max_dist_m)
+    fitness = float(np.isfinite(dist).mean())
+    if fitness < min_fitness:
+        raise AlignmentError(
+            f"{where}: only {100 * fitness:.0f}% of the first frame's points lie within {100 * max_dist_m:.0f} cm "
+            f"of the reference map (need {100 * min_fitness:.0f}%); the sessions do not start at the same pose "
+            f"or show different rows. Try --global-registration, or check that REF and CUR are the same row.")
+    return fitness
+
+
+def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrite: bool = False,
+                  progress: Progress = None) -> RunResult:
+    """``fruittrack associate``: a later session registered to the reference map, with the reference ids."""
+    from scipy.spatial import cKDTree
+
+    from .alignment import stable_mask
+    from .association import InterSessionAssociator
+    from .io import write_png
+    from .visualize import View, render_association
+
+    ref = read_map_output(ref_dir)
+    seq = _open_sequence(Path(cur_dir), cfg)
+    _refuse_inside(seq.root, Path(out))
+    a = cfg.alignment
+    T_ref_from_cur, align_info = _initial_alignment(ref.points, seq, cfg, ref.poses[0] if len(ref.poses) else np.eye(4))
+    stable = ref.points[stable_mask(ref.points, a.up_axis, a.stable_min_m, a.stable_max_m)]
+    ref_tree = cKDTree(ref.points)
+
+    def first_frame_check(points_world):
+        align_info["first_frame_fitness"] = round(check_alignment(
+            points_world, ref_tree, 3 * cfg.odometry.frame_voxel_size_m, a.min_fitness, seq.root), 4)
+
+    assoc = InterSessionAssociator(ref.fruits.ids, ref.fruits.centroids, cfg.association.ref_gate_m,
+                                   cfg.tracking.gate_m, cfg.tracking.update, cfg.association.final_assignment,
+                                   cfg.tracking.merge_fragments)
+    with atomic_output_dir(out, overwrite) as stage:
+        run = run_session(seq, stage / "masks", cfg, assoc, T_ref_from_cur, static_points_world=stable,
+                          progress=progress, on_first_frame=first_frame_check)
+        with run.timer("finalize"):
+            res = assoc.finish()
+            _relabel_outputs(run, res.lut, seq, stage / "masks")
+        fruits = _fruit_table(res.fruit_tracks)
+        (stage / "T_ref_from_cur.txt").write_text(
+            "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in T_ref_from_cur))
+        (stage / "associations.csv").write_text(_associations_csv(ref.fruits, fruits, res))
+        n_matched = sum(1 for s in res.status.values() if s == "matched")
+        extra = {"matched": n_matched, "new": len(res.status) - n_matched, "missing": int(len(res.missing_ref_ids)),
+                 "alignment": align_info, "reference": str(Path(ref_dir))}
+        result = _finish_outputs(stage, run, seq, fruits, cfg, extra, Path(out))
+        points, colors, labels = _read_back(stage)
+        ref_pos = dict(zip(ref.fruits.ids.tolist(), ref.fruits.centroids))
+        matches = [(int(fid), ref_pos[int(fid)], c) for fid, c in zip(fruits.ids, fruits.centroids)
+                   if res.status.get(int(fid)) == "matched" and int(fid) in ref_pos]
+        view = View.from_poses(np.concatenate([ref.poses, run.poses]) @ seq.camera.T_base_from_cam)
+        write_png(stage / "association.png", render_association(ref.points, ref.labels, points, labels, view,
+                                                                matches, ref.colors, colors))
+    return result
+
+
+def _read_back(stage: Path):
+    out = read_map_output(stage)
+    return out.points, out.colors, out.labels
+
+
+def _associations_csv(ref_fruits: FruitTable, cur_fruits: FruitTable, res) -> str:
+    import csv
+    import io as _io
+
+    buf = _io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["id", "status", "ref_x", "ref_y", "ref_z", "cur_x", "cur_y", "cur_z", "displacement_m"])
+    ref_pos = dict(zip(ref_fruits.ids.tolist(), ref_fruits.centroids))
+    fmt = lambda v: f"{v:.6f}"  # noqa: E731
+    for fid, c in zip(cur_fruits.ids.tolist(), cur_fruits.centroids):
+        if res.status.get(fid) == "matched" and fid in ref_pos:
+            r = ref_pos[fid]
+            w.writerow([fid, "matched", *map(fmt, r), *map(fmt, c), fmt(float(np.linalg.norm(c - r)))])
+        else:
+            w.writerow([fid, "new", "", "", "", *map(fmt, c), ""])
+    for fid in res.missing_ref_ids.tolist():
+        r = ref_pos[fid]
+        w.writerow([fid, "missing", *map(fmt, r), "", "", "", ""])
+    return buf.getvalue()

@@ -1,0 +1,240 @@
+"""Intra-session fruit tracking (seed 000 Sec. III-B) and the paper's 2D baselines (Table III).
+
+Every tracker takes the detections of one frame (their 3D centroids in the world frame, boxes and masks) and
+returns one id per detection. Ids are positive integers, unique over the session. No two detections of one frame
+ever take the same id: candidate pairs are resolved one-to-one, nearest first.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FrameObservations:
+    """What a tracker sees of one frame: K detections that passed the depth gate."""
+
+    frame_index: int
+    centroids_world: np.ndarray  # (K,3)
+    boxes_xyxy: np.ndarray  # (K,4)
+    masks: np.ndarray  # (K,H,W) bool
+    diameters_m: np.ndarray  # (K,) size estimate per detection, nan if unknown
+    touches_border: np.ndarray  # (K,) bool: box touches the image border (partial view)
+
+    def __len__(self) -> int:
+        return len(self.centroids_world)
+
+
+def greedy_one_to_one(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
+    """Pairs (row, col) with cost <= gate, taken in increasing cost, each row and column at most once.
+
+    Ties are broken by (row, col) so the result is deterministic.
+    """
+    if cost.size == 0:
+        return []
+    rows, cols = np.nonzero(cost <= gate)
+    order = np.lexsort((cols, rows, cost[rows, cols]))
+    used_r, used_c, pairs = set(), set(), []
+    for k in order:
+        r, c = int(rows[k]), int(cols[k])
+        if r not in used_r and c not in used_c:
+            used_r.add(r)
+            used_c.add(c)
+            pairs.append((r, c))
+    return pairs
+
+
+def pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)))
+    return np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
+
+
+@dataclass
+class Track:
+    """Everything known about one fruit of the session."""
+
+    id: int
+    centroid: np.ndarray  # the database entry used for matching (Sec. III-B)
+    observations: list = field(default_factory=list)  # centroids_world of each observation
+    diameters: list = field(default_factory=list)
+    complete_view: list = field(default_factory=list)
+    frames: list = field(default_factory=list)
+    first_frame: int = -1
+    last_frame: int = -1
+
+    @property
+    def n_observations(self) -> int:
+        return len(self.observations)
+
+    def robust_centroid(self) -> np.ndarray:
+        """Median of the observed centroids: the entry point for anything judged after the session."""
+        return np.median(np.asarray(self.observations), axis=0)
+
+    def diameter(self) -> float:
+        d = np.asarray(self.diameters, dtype=np.float64)
+        full = np.asarray(self.complete_view, dtype=bool)
+        ok = np.isfinite(d)
+        if (ok & full).any():
+            ok &= full
+        return float(np.median(d[ok])) if ok.any() else float("nan")
+
+
+class TrackBook:
+    """The centroid database C_db of Sec. III-B with the per-fruit statistics of the outputs."""
+
+    def __init__(self, update: str = "overwrite", first_id: int = 1):
+        if update not in ("overwrite", "cma"):
+            raise ValueError(f"unknown centroid update rule {update!r}")
+        self.update = update
+        self.tracks: dict[int, Track] = {}
+        self.next_id = first_id
+
+    def new(self, frame: int, centroid: np.ndarray, diameter: float, complete: bool) -> int:
+        tid = self.next_id
+        self.next_id += 1
+        self.tracks[tid] = Track(tid, np.array(centroid, dtype=np.float64), first_frame=frame)
+        self.observe(tid, frame, centroid, diameter, complete)
+        return tid
+
+    def observe(self, tid: int, frame: int, centroid: np.ndarray, diameter: float, complete: bool) -> None:
+        t = self.tracks[tid]
+        n = len(t.observations)
+        if n and self.update == "cma":
+            t.centroid = (t.centroid * n + centroid) / (n + 1)  # cumulative moving average (seed 002 Eq. 7)
+        else:
+            t.centroid = np.array(centroid, dtype=np.float64)  # overwrite with the newest (seed 000 Fig. 3)
+        t.observations.append(np.array(centroid, dtype=np.float64))
+        t.diameters.append(float(diameter))
+        t.complete_view.append(bool(complete))
+        t.frames.append(int(frame))
+        t.last_frame = frame
+
+    def ids(self) -> np.ndarray:
+        return np.fromiter(self.tracks.keys(), dtype=np.int64, count=len(self.tracks))
+
+    def centroids(self, ids: np.ndarray | None = None) -> np.ndarray:
+        ids = self.ids() if ids is None else ids
+        return np.array([self.tracks[int(i)].centroid for i in ids]).reshape(-1, 3)
+
+
+class Centers3DTracker:
+    """Nearest neighbour of 3D centroids within a gate (seed 000 Sec. III-B, ``centers3d``)."""
+
+    def __init__(self, gate_m: float, update: str = "overwrite"):
+        self.gate_m = gate_m
+        self.book = TrackBook(update)
+
+    def step(self, obs: FrameObservations) -> np.ndarray:
+        ids = np.zeros(len(obs), np.int64)
+        db_ids = self.book.ids()
+        pairs = greedy_one_to_one(pairwise_distances(obs.centroids_world, self.book.centroids(db_ids)), self.gate_m)
+        matched = {r: int(db_ids[c]) for r, c in pairs}
+        for k in range(len(obs)):
+            args = (obs.frame_index, obs.centroids_world[k], obs.diameters_m[k], not obs.touches_border[k])
+            if k in matched:
+                ids[k] = matched[k]
+                self.book.observe(matched[k], *args)
+            else:
+                ids[k] = self.book.new(*args)
+        return ids
+
+
+def box_centers(boxes: np.ndarray) -> np.ndarray:
+    return np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], axis=1)
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU (len(a), len(b)) of boxes xyxy."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)))
+    x1 = np.maximum(a[:, None, 0], b[None, :, 0])
+    y1 = np.maximum(a[:, None, 1], b[None, :, 1])
+    x2 = np.minimum(a[:, None, 2], b[None, :, 2])
+    y2 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
+
+
+class PreviousFrameTracker:
+    """The paper's 2D baselines: match against the detections of the previous frame only (Table III).
+
+    ``centers2d``: nearest box centre within ``gate_px``; ``iou``: best box IoU >= ``min_iou`` (reference rule).
+    """
+
+    def __init__(self, method: str, gate_px: float = 17.32, min_iou: float = 0.1, update: str = "overwrite"):
+        if method not in ("centers2d", "iou"):
+            raise ValueError(f"unknown 2D tracking method {method!r}")
+        self.method, self.gate_px, self.min_iou = method, gate_px, min_iou
+        self.book = TrackBook(update)
+        self._prev_boxes = np.zeros((0, 4))
+        self._prev_ids = np.zeros(0, np.int64)
+
+    def step(self, obs: FrameObservations) -> np.ndarray:
+        if self.method == "centers2d":
+            cost = pairwise_distances(box_centers(obs.boxes_xyxy), box_centers(self._prev_boxes))
+            pairs = greedy_one_to_one(cost, self.gate_px)
+        else:
+            pairs = greedy_one_to_one(1.0 - box_iou(obs.boxes_xyxy, self._prev_boxes), 1.0 - self.min_iou)
+        matched = {r: int(self._prev_ids[c]) for r, c in pairs}
+        ids = np.zeros(len(obs), np.int64)
+        for k in range(len(obs)):
+            args = (obs.frame_index, obs.centroids_world[k], obs.diameters_m[k], not obs.touches_border[k])
+            if k in matched:
+                ids[k] = matched[k]
+                self.book.observe(matched[k], *args)
+            else:
+                ids[k] = self.book.new(*args)
+        self._prev_boxes, self._prev_ids = obs.boxes_xyxy.copy(), ids.copy()
+        return ids
+
+
+def make_tracker(cfg) -> Centers3DTracker | PreviousFrameTracker:
+    """Factory from ``TrackingConfig``."""
+    if cfg.method == "centers3d":
+        return Centers3DTracker(cfg.gate_m, cfg.update)
+    return PreviousFrameTracker(cfg.method, cfg.gate_px, cfg.min_iou, cfg.update)
+
+
+def merge_fragments(tracks: list[Track], gate_m: float, anchors: dict[int, int] | None = None) -> dict[int, int]:
+    """Join tracks that are one fruit seen in two separate stretches: robust centroids within ``gate_m`` and never
+    observed in the same frame. Returns {track id: id of the track it joins} (the oldest track keeps its id).
+
+    ``anchors`` optionally fixes the final id of some tracks (e.g. matched to a reference fruit); a fragment may
+    join an anchored track, but two differently anchored tracks are never joined.
+    """
+    anchors = anchors or {}
+    order = sorted(tracks, key=lambda t: (t.first_frame, t.id))
+    if len(order) < 2:
+        return {}
+    cents = np.array([t.robust_centroid() for t in order])
+    parent = list(range(len(order)))
+    frames = [set(t.frames) for t in order]
+    anchor = [anchors.get(t.id) for t in order]
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    d = pairwise_distances(cents, cents)
+    iu, ju = np.nonzero(np.triu(d <= gate_m, 1))
+    for k in np.lexsort((ju, iu, d[iu, ju])):
+        a, b = find(int(iu[k])), find(int(ju[k]))
+        if a == b or frames[a] & frames[b]:
+            continue
+        if anchor[a] is not None and anchor[b] is not None and anchor[a] != anchor[b]:
+            continue
+        keep, drop = (a, b) if a < b else (b, a)
+        parent[drop] = keep
+        frames[keep] |= frames[drop]
+        anchor[keep] = anchor[keep] if anchor[keep] is not None else anchor[drop]
+    return {order[i].id: order[find(i)].id for i in range(len(order)) if find(i) != i}

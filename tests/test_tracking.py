@@ -1,0 +1,88 @@
+import numpy as np
+
+from fruittrack.association import InterSessionAssociator, hungarian_gated
+from fruittrack.tracking import (Centers3DTracker, FrameObservations, PreviousFrameTracker, greedy_one_to_one,
+                                 merge_fragments)
+
+
+def obs(frame, cents, boxes=None):
+    cents = np.asarray(cents, float).reshape(-1, 3)
+    k = len(cents)
+    boxes = np.zeros((k, 4)) if boxes is None else np.asarray(boxes, float)
+    return FrameObservations(frame, cents, boxes, np.zeros((k, 2, 2), bool), np.full(k, 0.08), np.zeros(k, bool))
+
+
+def test_centers3d_keeps_ids_within_gate_and_founds_new_ones():
+    tr = Centers3DTracker(gate_m=0.07)
+    a = tr.step(obs(0, [[0, 0, 0], [0.5, 0, 0]]))
+    b = tr.step(obs(1, [[0.5, 0.02, 0], [0.01, 0, 0], [1.0, 0, 0]]))
+    assert list(a) == [1, 2]
+    assert list(b) == [2, 1, 3]
+    c = tr.step(obs(2, [[0.2, 0, 0]]))  # beyond every gate -> new
+    assert list(c) == [4]
+    t1 = tr.book.tracks[1]
+    assert t1.n_observations == 2 and t1.first_frame == 0 and t1.last_frame == 1
+    np.testing.assert_allclose(t1.centroid, [0.01, 0, 0])  # overwrite rule
+
+
+def test_no_two_detections_of_one_frame_share_an_id():
+    tr = Centers3DTracker(gate_m=0.07)
+    tr.step(obs(0, [[0, 0, 0]]))
+    ids = tr.step(obs(1, [[0.03, 0, 0], [0.01, 0, 0]]))
+    assert sorted(ids) == [1, 2] and ids[1] == 1  # the nearer one keeps the id
+
+
+def test_cma_update_is_running_mean():
+    tr = Centers3DTracker(gate_m=0.07, update="cma")
+    for f, x in enumerate([0.0, 0.02, 0.04]):
+        tr.step(obs(f, [[x, 0, 0]]))
+    np.testing.assert_allclose(tr.book.tracks[1].centroid, [0.02, 0, 0])
+
+
+def test_greedy_one_to_one_is_deterministic_on_ties():
+    cost = np.array([[1.0, 1.0], [1.0, 1.0]])
+    assert greedy_one_to_one(cost, 2.0) == [(0, 0), (1, 1)]
+    assert greedy_one_to_one(cost, 0.5) == []
+
+
+def test_2d_baselines_match_previous_frame_only():
+    tr = PreviousFrameTracker("centers2d", gate_px=17.32)
+    a = tr.step(obs(0, [[0, 0, 0]], [[100, 100, 120, 120]]))
+    b = tr.step(obs(1, [[0, 0, 0]], [[110, 100, 130, 120]]))  # centre moved 10 px
+    c = tr.step(obs(2, [[0, 0, 0]], [[150, 100, 170, 120]]))  # moved 40 px
+    assert a[0] == b[0] != c[0]
+    tr = PreviousFrameTracker("iou", min_iou=0.1)
+    a = tr.step(obs(0, [[0, 0, 0]], [[0, 0, 10, 10]]))
+    b = tr.step(obs(1, [[0, 0, 0]], [[5, 0, 15, 10]]))  # IoU 1/3
+    c = tr.step(obs(2, [[0, 0, 0]], [[14, 0, 24, 10]]))  # IoU 1/19 < 0.1
+    assert a[0] == b[0] != c[0]
+
+
+def test_merge_fragments_joins_disjoint_nearby_tracks_only():
+    tr = Centers3DTracker(gate_m=0.05)
+    tr.step(obs(0, [[1, 0, 0]]))
+    tr.step(obs(1, [[1.04, 0, 0]]))
+    tr.step(obs(2, [[0.985, 0, 0]]))  # 5.5 cm from the overwritten centroid: a new track 2
+    tr.step(obs(3, [[0.3, 0, 0], [0.32, 0, 0]]))  # two fruits seen together (tracks 3, 4): never joined
+    assert len(tr.book.tracks) == 4
+    joins = merge_fragments(list(tr.book.tracks.values()), 0.05)
+    assert joins == {2: 1}
+
+
+def test_hungarian_gated_maximises_matches():
+    cost = np.array([[0.1, 0.2], [0.15, 9.0]])
+    assert sorted(hungarian_gated(cost, 1.0)) == [(0, 1), (1, 0)]  # greedy would take (0,0) and lose row 1
+
+
+def test_inter_session_ids_reference_new_and_missing():
+    ref_ids = np.array([1, 2, 5])
+    ref_c = np.array([[0, 0, 0], [0.5, 0, 0], [2.0, 0, 0]])
+    for mode in ("hungarian", "greedy"):
+        a = InterSessionAssociator(ref_ids, ref_c, ref_gate_m=0.2345, gate_m=0.07, final_assignment=mode)
+        a.step(obs(0, [[0.1, 0, 0], [0.55, 0.05, 0]]))
+        a.step(obs(1, [[0.11, 0, 0], [1.2, 0, 0]]))  # a new fruit far from all references
+        a.step(obs(2, [[1.21, 0, 0]]))
+        res = a.finish()
+        assert set(res.final_ids) == {1, 2, 6}, mode
+        assert res.status[6] == "new" and res.status[1] == "matched"
+        assert list(res.missing_ref_ids) == [5]
