@@ -7,6 +7,8 @@ dataset:
   image_stride: 8
   depth_scale: null
   max_frames: -1
+  noise_sigma_m: 0.0
+  noise_invalid_fraction: 0.0
 segmentation:
   method: masks
   masks_dir: null
@@ -18,6 +20,7 @@ segmentation:
     threads: 2
     classes: []
     prefetch_frames: 2
+    mask_mode: polygon
   emulator:
     recall: 0.5
     false_positives_per_frame: 0.15
@@ -28,8 +31,13 @@ segmentation:
   color:
     min_saturation: 90
     min_value: 60
+    hue_max_deg: 60.0
+    hue_wrap_min_deg: 300.0
     min_area_px: 150
+    open_px: 5
+    close_px: 7
     split_touching: true
+    neck_ratio: 0.8
 odometry:
   mode: icp
   voxel_size_m: 0.01
@@ -43,6 +51,7 @@ odometry:
   max_correction_m: 0.25
   max_correction_deg: 15.0
   min_points: 50
+  min_fitness: 0.1
 tracking:
   method: centers3d
   gate_m: 0.0707
@@ -81,6 +90,8 @@ evaluation:
   - 20.0
   rpe_step_frames: 10
   trackeval_crosscheck: false
+  gt_rows:
+  - 0
 simulation:
   row_length_m: 4.0
   plant_spacing_m: 0.4
@@ -89,9 +100,9 @@ simulation:
   fruit_max_height_m: 1.8
   fruit_min_diameter_m: 0.06
   fruit_max_diameter_m: 0.1
-  leaves_per_plant: 24
-  leaf_min_length_m: 0.1
-  leaf_max_length_m: 0.22
+  leaves_per_plant: 40
+  leaf_min_length_m: 0.12
+  leaf_max_length_m: 0.25
   pot_height_m: 0.3
   plant_height_m: 2.0
   second_row: true

@@ -29,20 +29,32 @@ class DatasetConfig:
     depth_scale: Optional[float] = None
     # -1: all frames.
     max_frames: int = -1
+    # Synthetic depth corruption for robustness studies (seed 000 Table VI): Gaussian noise, then a fraction of
+    # pixels set invalid; noisy values are clipped to [0, max depth] as in the reference. Seeded by ``seed``.
+    noise_sigma_m: float = 0.0
+    noise_invalid_fraction: float = 0.0
 
 
 @dataclass
 class OnnxConfig:
+    """Ultralytics YOLO segmentation/detection model exported to ONNX (see docs/onnx.md)."""
+
     model_path: Optional[str] = None
-    # The reference code hard-codes conf=0.5; Ultralytics' predict default is 0.25.
+    # A detection needs score > conf_threshold. The reference code hard-codes 0.5; Ultralytics' predict default is
+    # 0.25 (more, less certain fruits). On the orchard frame 0.5 finds 25 of the 26 annotated apples, 0.25 all 26.
     conf_threshold: float = 0.5
+    # NMS: a box overlapping a higher-scoring box of the same class by IoU > this is dropped (Ultralytics: 0.7).
     iou_threshold: float = 0.7
     max_det: int = 300
+    # onnxruntime intra-op threads (0: all cores).
     threads: int = 2
     # Class names to keep; empty keeps every class (the reference keeps every detection).
     classes: list = field(default_factory=list)
-    # Read and preprocess the next frames in a background thread while the model runs.
+    # Read and preprocess the next frames in a background thread while the model runs (0: off).
     prefetch_frames: int = 2
+    # polygon: Ultralytics' masks.xy polygons filled at the image resolution (what the reference code uses);
+    # input: its mask bitmaps (masks.data) resized to the image; native: its retina_masks=True path.
+    mask_mode: Literal["polygon", "input", "native"] = "polygon"
 
 
 @dataclass
@@ -59,12 +71,25 @@ class EmulatorConfig:
 
 @dataclass
 class ColorConfig:
-    """Classical colour-threshold segmenter (no model file); see segmentation/color.py for its limits."""
+    """Classical colour-threshold segmenter (no model file); see segmentation/color.py for its limits.
 
+    Finds red, orange and yellow fruit; green fruit on green leaves is not found.
+    """
+
+    # OpenCV HSV, 0-255.
     min_saturation: int = 90
     min_value: int = 60
+    # Fruit hues: 0..hue_max_deg (red, orange, yellow) and hue_wrap_min_deg..360 (crimson, pink-red: the orchard
+    # apples have hues 310-350 degrees).
+    hue_max_deg: float = 60.0
+    hue_wrap_min_deg: float = 300.0
     min_area_px: int = 150
+    # Morphological opening / closing disc diameters (pixels).
+    open_px: int = 5
+    close_px: int = 7
+    # Split touching fruits (distance transform + watershed) where the outline narrows below neck_ratio x radius.
     split_touching: bool = True
+    neck_ratio: float = 0.8
 
 
 @dataclass
@@ -97,6 +122,8 @@ class OdometryConfig:
     max_correction_deg: float = 15.0
     # A frame with fewer valid points than this keeps the guess.
     min_points: int = 50
+    # ... and so does a frame whose inlier fraction (points within 3 * frame_voxel_size_m of the map) is below this.
+    min_fitness: float = 0.1
 
 
 @dataclass
@@ -171,6 +198,10 @@ class EvaluationConfig:
     rpe_step_frames: int = 10
     # Also run TrackEval (when importable) on the exported MOTChallenge files; its figures go to metrics.json.
     trackeval_crosscheck: bool = False
+    # Rows evaluated when the GT folder has gt_visibility.csv (id,row,...; 0 = the row of interest, as the simulator
+    # writes it): GT fruits of other rows become ignore regions (neither FN nor, when predicted, FP), since the
+    # pipeline drops them by its depth gate (Sec. III-A). Empty: every GT fruit counts.
+    gt_rows: list = field(default_factory=lambda: [0])
 
 
 @dataclass
@@ -189,9 +220,9 @@ class SimulationConfig:
     fruit_max_height_m: float = 1.8
     fruit_min_diameter_m: float = 0.06
     fruit_max_diameter_m: float = 0.10
-    leaves_per_plant: int = 24
-    leaf_min_length_m: float = 0.10
-    leaf_max_length_m: float = 0.22
+    leaves_per_plant: int = 40
+    leaf_min_length_m: float = 0.12
+    leaf_max_length_m: float = 0.25
     pot_height_m: float = 0.3
     plant_height_m: float = 2.0
     # A second row behind the first, beyond the 0.4-1.0 m depth gate, with its own fruits.

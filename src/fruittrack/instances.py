@@ -5,8 +5,9 @@ Rules, in the paper's order:
    fruits of the rows behind are dropped;
 2. centroid: the bounding-box centre pixel back-projected with its depth; where that pixel has no valid depth or
    is not on the mask (a leaf in front, a hole), the mask's median depth is used instead;
-3. size: the box's larger side at the fruit's depth, corrected for the sphere's front surface being nearer than
-   its centre (d = w z / (f - w/2)).
+3. size: the silhouette diameter w = sqrt(box width * box height) in pixels at the fruit's depth, corrected for
+   the front surface being nearer than the centre of a sphere: d = w z / (f - w/2). The geometric mean of the
+   sides is less sensitive than either side to a mask that bleeds along one direction.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
         if not (m[v, u] and depth_min_m < z < depth_max_m):
             z = float(np.median(d))
         p_cam = backproject(np.array([float(u)]), np.array([float(v)]), np.array([z]), K)[0]
-        side = float(max(x2 - x1, y2 - y1))
+        side = float(np.sqrt(max(x2 - x1, 0) * max(y2 - y1, 0)))
         keep.append(k)
         cents.append(transform(T_world_from_cam, p_cam[None])[0])
         diams.append(side * z / max(f - side / 2, 1.0))

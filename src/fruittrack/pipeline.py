@@ -84,6 +84,20 @@ class SessionRun:
     seconds: float
 
 
+def corrupt_depth(depth_m: np.ndarray, sigma_m: float, invalid_fraction: float, seed: int, frame: int) -> np.ndarray:
+    """The depth-noise ablation of seed 000 (Table VI): Gaussian noise on valid pixels, clipped to
+    [0, max depth], then a random fraction of pixels invalid. Deterministic per (seed, frame)."""
+    rng = np.random.default_rng([seed, frame, 7])
+    valid = depth_m > 0
+    out = depth_m.astype(np.float32).copy()
+    if sigma_m > 0:
+        out[valid] += rng.normal(0.0, sigma_m, int(valid.sum())).astype(np.float32)
+        out = np.clip(out, 0.0, float(depth_m.max()) if depth_m.size else 0.0)
+    if invalid_fraction > 0:
+        out[rng.random(out.shape) < invalid_fraction] = 0.0
+    return out
+
+
 def _make_odometry(cfg: Config, T_init: np.ndarray):
     from .odometry import make_odometry
 
@@ -122,6 +136,8 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
     for i in range(n):
         with timer("read"):
             frame = seq.frame(i)
+            if d.noise_sigma_m > 0 or d.noise_invalid_fraction > 0:
+                frame.depth_m = corrupt_depth(frame.depth_m, d.noise_sigma_m, d.noise_invalid_fraction, cfg.seed, i)
         with timer("segmentation"):
             det = segmenter(frame)
         with timer("points"):

@@ -43,7 +43,8 @@ class FrameMatch:
     n_pred: int
     fp_background: int  # predictions lying mostly on background
     duplicates: int  # further predictions on an already matched GT
-    fp: int  # false positives under the chosen duplicate rule
+    fp: int  # false positives under the duplicate rule
+    duplicates_rule: str = "fp"
 
     @property
     def tp(self) -> int:
@@ -80,7 +81,7 @@ def match_frame(frame: FrameInstances, duplicates: Duplicates = "fp") -> FrameMa
     fp = on_background + (dups if duplicates == "fp" else 0)
     return FrameMatch(frame.gt_ids[gi] if len(gi) else np.zeros(0, np.int64),
                       frame.pred_ids[pj] if len(pj) else np.zeros(0, np.int64),
-                      n_gt, n_pred, on_background, dups, fp)
+                      n_gt, n_pred, on_background, dups, fp, duplicates)
 
 
 def match_frames(frames: Iterable[FrameInstances], duplicates: Duplicates = "fp") -> list[FrameMatch]:
@@ -124,11 +125,14 @@ class DetectionResult:
                 "accuracy": self.accuracy, "precision": self.precision, "recall": self.recall, "f1": self.f1}
 
 
-def evaluate_detection(matches: Sequence[FrameMatch], duplicates: Duplicates = "fp") -> DetectionResult:
+def evaluate_detection(matches: Sequence[FrameMatch]) -> DetectionResult:
+    rules = {m.duplicates_rule for m in matches}
+    if len(rules) > 1:
+        raise ValueError("frames were matched with different duplicate rules")
     return DetectionResult(
         tp=sum(m.tp for m in matches), fp=sum(m.fp for m in matches), fn=sum(m.fn for m in matches),
         fp_background=sum(m.fp_background for m in matches), duplicates=sum(m.duplicates for m in matches),
-        duplicates_rule=duplicates, frames=len(matches))
+        duplicates_rule=rules.pop() if rules else "fp", frames=len(matches))
 
 
 # --------------------------------------------------------------------------------------------- association

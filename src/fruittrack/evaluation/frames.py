@@ -37,6 +37,8 @@ class FrameInstances:
     pred_boxes: np.ndarray  # (P,4) float64
     overlap: np.ndarray  # (G,P) pixels labelled with both
     pred_background: np.ndarray  # (P,) pixels of each prediction on GT background
+    ignored_gt: int = 0  # GT instances dropped as ignore regions
+    ignored_pred: int = 0  # predictions dropped because they lie mostly on an ignored GT instance
 
     @staticmethod
     def empty() -> "FrameInstances":
@@ -88,8 +90,14 @@ def _instances(ids: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndar
     return uniq.astype(np.int64), counts.astype(np.int64), boxes
 
 
-def frame_instances(gt: np.ndarray, pred: np.ndarray) -> FrameInstances:
-    """Reduce a GT and a predicted instance-id mask of the same shape (0 = background) to :class:`FrameInstances`."""
+def frame_instances(gt: np.ndarray, pred: np.ndarray, ignore_gt=None) -> FrameInstances:
+    """Reduce a GT and a predicted instance-id mask of the same shape (0 = background) to :class:`FrameInstances`.
+
+    ``ignore_gt``: GT ids that are ignore regions (e.g. fruits of the row behind, which the paper's pipeline drops by
+    its depth gate): they are removed from the GT, and so is every prediction whose largest overlap is with an
+    ignored instance and is larger than its pixels on background (it counts as neither TP nor FP). Pixels of a kept
+    prediction on an ignored instance count as background.
+    """
     gt = np.asarray(gt)
     pred = np.asarray(pred)
     if gt.shape != pred.shape or gt.ndim != 2:
@@ -114,7 +122,21 @@ def frame_instances(gt: np.ndarray, pred: np.ndarray) -> FrameInstances:
     if on_bg.any():
         ids, counts = np.unique(p[on_bg], return_counts=True)
         background[np.searchsorted(pred_ids, ids)] = counts
-    return FrameInstances(gt_ids, gt_areas, gt_boxes, pred_ids, pred_areas, pred_boxes, overlap, background)
+    out = FrameInstances(gt_ids, gt_areas, gt_boxes, pred_ids, pred_areas, pred_boxes, overlap, background)
+    return _drop_ignored(out, ignore_gt) if ignore_gt else out
+
+
+def _drop_ignored(f: FrameInstances, ignore_gt) -> FrameInstances:
+    ig = np.isin(f.gt_ids, np.fromiter(ignore_gt, np.int64))
+    if not ig.any():
+        return f
+    ov_ig = f.overlap[ig].max(axis=0) if len(f.pred_ids) else np.zeros(0, np.int64)
+    ov_keep = f.overlap[~ig].max(axis=0) if (~ig).any() and len(f.pred_ids) else np.zeros(len(f.pred_ids), np.int64)
+    drop = (ov_ig > ov_keep) & (ov_ig > f.pred_background)
+    keep = ~drop
+    background = (f.pred_background + f.overlap[ig].sum(axis=0))[keep]
+    return FrameInstances(f.gt_ids[~ig], f.gt_areas[~ig], f.gt_boxes[~ig], f.pred_ids[keep], f.pred_areas[keep],
+                          f.pred_boxes[keep], f.overlap[~ig][:, keep], background, int(ig.sum()), int(drop.sum()))
 
 
 # --------------------------------------------------------------------------------------------- folders
@@ -139,13 +161,15 @@ class FrameSet:
         return len(self.frames)
 
 
-def load_frame_set(gt_masks: Path, pred_masks: Path, pred_stems: list | None = None) -> FrameSet:
+def load_frame_set(gt_masks: Path, pred_masks: Path, pred_stems: list | None = None,
+                   ignore_gt=None) -> FrameSet:
     """Pair ``gt_masks/<stem>.png`` with ``pred_masks/<stem>.png``.
 
     ``pred_stems`` are the frames the run processed (``map.npz`` ``stems``); by default the predicted PNGs. The
     evaluated frames are the GT frames up to the last processed one: a GT frame in that range without a predicted
     mask counts as a frame with no predictions (logged), GT frames after it (a run with ``max_frames``) are left
     out. A processed frame without a GT mask, unreadable PNGs and size mismatches raise :class:`InputError`.
+    ``ignore_gt``: see :func:`frame_instances`.
     """
     from ..io import read_label_png
 
@@ -186,7 +210,7 @@ def load_frame_set(gt_masks: Path, pred_masks: Path, pred_stems: list | None = N
         else:
             missing.append(stem)
             pred = np.zeros_like(gt)
-        frames.append(frame_instances(gt, pred))
+        frames.append(frame_instances(gt, pred, ignore_gt))
     if missing:
         log.warning("%s: %d of %d evaluated frames have no predicted mask; counted as frames without predictions "
                     "(first: %s)", pred_masks, len(missing), len(stems), missing[0])

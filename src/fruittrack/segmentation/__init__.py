@@ -33,11 +33,14 @@ def make_segmenter(cfg: "SegmentationConfig", sequence: "Sequence") -> Segmenter
 
         c = cfg.color
         return ColorSegmenter(min_saturation=c.min_saturation, min_value=c.min_value, min_area_px=c.min_area_px,
-                              split_touching=c.split_touching)
+                              split_touching=c.split_touching, hue_max_deg=c.hue_max_deg,
+                              hue_wrap_min_deg=c.hue_wrap_min_deg, open_px=c.open_px, close_px=c.close_px,
+                              neck_ratio=c.neck_ratio)
     if cfg.method == "onnx":
         from .onnx_yolo import YoloOnnxSegmenter
 
         o = cfg.onnx
         return YoloOnnxSegmenter(o.model_path, conf_threshold=o.conf_threshold, iou_threshold=o.iou_threshold,
-                                 max_det=o.max_det, threads=o.threads, classes=tuple(o.classes))
+                                 max_det=o.max_det, threads=o.threads, classes=tuple(o.classes),
+                                 mask_mode=o.mask_mode)
     raise ValueError(f"unknown segmenter {cfg.method!r}")

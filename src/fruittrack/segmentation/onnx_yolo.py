@@ -26,14 +26,23 @@ Decoding contract (Ultralytics 8.4; see docs/onnx.md):
 * **Selection**: candidates with score ``> conf_threshold``, optional class filter, at most 30000 by score, class-aware
   greedy NMS (boxes offset by ``class * 7680``, a box is suppressed by a higher-scoring one when their IoU is
   ``> iou_threshold``, exactly torchvision's rule), at most ``max_det`` kept.
-* **Masks** (``mask_mode="input"``, Ultralytics' default ``process_mask`` path): mask logits ``coeffs @ protos``,
-  bilinearly up-sampled (``align_corners=False``) to the input size, ``> 0``, cropped to the box in input pixels
-  (columns ``x1 <= c < x2``, rows ``y1 <= r < y2``), then taken to the original resolution by removing the pad and
-  resizing (each original pixel takes the input pixel under its centre). ``mask_mode="native"`` is Ultralytics'
-  ``retina_masks`` path instead: logits resampled straight to the original resolution, ``> 0``, cropped to the box in
-  original pixels. Both were measured against Ultralytics' own predictions on the orchard frames (see docs/onnx.md);
-  ``input`` is the default because it is what ``yolo predict`` outputs. Only the box region is computed. Detections
-  whose mask is empty are dropped, as Ultralytics does.
+* **Masks**: Ultralytics' default ``process_mask`` path in input space: mask logits ``coeffs @ protos``, bilinearly
+  up-sampled (``align_corners=False``) to the input size, ``> 0``, cropped to the box in input pixels (columns
+  ``x1 <= c < x2``, rows ``y1 <= r < y2``). Then, to the original resolution, by ``mask_mode``:
+
+  - ``"polygon"`` (default): what Ultralytics hands its users as ``Results.masks.xy`` and what the seed reference
+    code paints into its instance image: the external contours of the input-space mask (vertices at pixel indices),
+    scaled to original pixels (pad removed, divided by the gain, clipped) and filled with ``cv2.fillPoly``;
+  - ``"input"``: the input-space bitmap (``Results.masks.data``) resized to the original: each original pixel takes
+    the input pixel under its centre;
+  - ``"native"``: Ultralytics' ``retina_masks=True`` path: logits resampled straight at the original pixel centres
+    (one bilinear tap through the letterbox), ``> 0``, cropped to the box in original pixels.
+
+  Measured against Ultralytics' own predictions on the two orchard frames (mask areas from its ``masks.xy``
+  polygons): ``polygon`` differs by at most 1.2 % per detection, ``input`` by up to +19 % and ``native`` by up to
+  +32 % (the bitmaps keep the half input pixel all around that a polygon through boundary pixel centres cuts off;
+  it matters most on small fruits). See docs/onnx.md. Only the box region is computed. Detections whose mask is
+  empty, or whose box lies entirely in the letterbox pad, are dropped.
 * **Boxes** back to original pixels: ``x = (x - pad_left) / (new_w / w0)``, ``y = (y - pad_top) / (new_h / h0)``,
   clipped to the image.
 
@@ -208,8 +217,9 @@ def _input_roi_mask(logits: np.ndarray, box_in: np.ndarray, lb: Letterbox) -> tu
 
 
 def masks_to_original(protos: np.ndarray | None, coeffs: np.ndarray, boxes_in: np.ndarray,
-                      boxes_orig: np.ndarray, lb: Letterbox, mode: str = "polygon") -> np.ndarray:
-    """Binary masks (N, orig_h, orig_w) of the kept detections; see the module docstring for the modes.
+                      boxes_orig: np.ndarray, lb: Letterbox, mode: str = "polygon") -> tuple[np.ndarray, np.ndarray]:
+    """Binary masks (N, orig_h, orig_w) of the kept detections and whether each is non-empty; see the module
+    docstring for the modes. Only each box's region is computed and written.
 
     Without prototypes (a detection model) each mask is its box in original pixels, cropped by the same rule.
     """
@@ -218,14 +228,16 @@ def masks_to_original(protos: np.ndarray | None, coeffs: np.ndarray, boxes_in: n
     n = len(boxes_in)
     H0, W0 = lb.orig_h, lb.orig_w
     out = np.zeros((n, H0, W0), dtype=bool)
+    nonempty = np.zeros(n, dtype=bool)
     if n == 0:
-        return out
+        return out, nonempty
     if protos is None:
         for k in range(n):
             x0, x1 = _crop_range(boxes_orig[k, 0], boxes_orig[k, 2], W0)
             y0, y1 = _crop_range(boxes_orig[k, 1], boxes_orig[k, 3], H0)
             out[k, y0:y1, x0:x1] = True
-        return out
+            nonempty[k] = x1 > x0 and y1 > y0
+        return out, nonempty
     nm, mh, mw = protos.shape
     logits = (coeffs.astype(np.float32) @ protos.reshape(nm, -1).astype(np.float32)).reshape(n, mh, mw)
     if mode == "input":
@@ -244,7 +256,9 @@ def masks_to_original(protos: np.ndarray | None, coeffs: np.ndarray, boxes_in: n
             yi = (np.arange(vs0, vs1) + 0.5) * lb.gain_y - 0.5 + lb.top
             xs = (xi + 0.5) * (mw / lb.in_w) - 0.5
             ys = (yi + 0.5) * (mh / lb.in_h) - 0.5
-            out[k, vs0:vs1, us0:us1] = _sample_bilinear(logits[k], ys, xs) > 0
+            m = _sample_bilinear(logits[k], ys, xs) > 0
+            out[k, vs0:vs1, us0:us1] = m
+            nonempty[k] = m.any()
             continue
         roi = _input_roi_mask(logits[k], boxes_in[k], lb)
         if roi is None:
@@ -254,7 +268,9 @@ def masks_to_original(protos: np.ndarray | None, coeffs: np.ndarray, boxes_in: n
             us = np.flatnonzero((cu >= c0) & (cu < c0 + m.shape[1]))
             vs = np.flatnonzero((rv >= r0) & (rv < r0 + m.shape[0]))
             if len(us) and len(vs):
-                out[k, vs[0]:vs[-1] + 1, us[0]:us[-1] + 1] = m[rv[vs] - r0][:, cu[us] - c0]
+                mo = m[rv[vs] - r0][:, cu[us] - c0]
+                out[k, vs[0]:vs[-1] + 1, us[0]:us[-1] + 1] = mo
+                nonempty[k] = mo.any()
             continue
         # polygon: Ultralytics Results.masks.xy (external contours of the input-space mask, vertices at pixel
         # indices, scaled to the original image and clipped), filled at the original resolution.
@@ -275,7 +291,8 @@ def masks_to_original(protos: np.ndarray | None, coeffs: np.ndarray, boxes_in: n
         sub[:] = 0
         cv2.fillPoly(sub, polys, 1, offset=(-x0, -y0))
         out[k, y0:y1, x0:x1] = sub.astype(bool)
-    return out
+        nonempty[k] = sub.any()
+    return out, nonempty
 
 
 # --------------------------------------------------------------------------------------------- metadata
@@ -342,8 +359,13 @@ class YoloOnnxSegmenter:
     ``conf_threshold``: a detection needs score ``>`` this (Ultralytics' predict default 0.25). ``iou_threshold``:
     NMS suppresses a box that overlaps a higher-scoring box of the same class by IoU ``>`` this (default 0.7).
     ``max_det``: most detections per frame. ``threads``: onnxruntime intra-op threads (0: onnxruntime's default,
-    all cores). ``classes``: class names to keep (empty: all). ``mask_mode``: ``"input"`` (Ultralytics default) or
-    ``"native"`` (Ultralytics ``retina_masks=True``).
+    all cores). ``classes``: class names to keep (empty: all). ``mask_mode``: ``"polygon"`` (Ultralytics'
+    ``masks.xy`` filled; default), ``"input"`` (its ``masks.data`` bitmaps resized) or ``"native"`` (its
+    ``retina_masks=True``); see the module docstring.
+
+    Stages, for callers that overlap them: :meth:`preprocess` (RGB -> tensor, letterbox), :meth:`infer` (= :meth:`run`
+    + :meth:`postprocess`); ``__call__`` does both; :meth:`segment_stream` prefetches in a thread. ``last_timing``
+    holds the milliseconds of each stage of the latest frame.
     """
 
     def __init__(self, model_path: str | Path | None, conf_threshold: float = 0.5, iou_threshold: float = 0.7,
@@ -576,11 +598,13 @@ class YoloOnnxSegmenter:
         boxes_orig[:, [1, 3]] = (boxes_orig[:, [1, 3]] - lb.top) / lb.gain_y
         boxes_orig[:, [0, 2]] = boxes_orig[:, [0, 2]].clip(0, lb.orig_w)
         boxes_orig[:, [1, 3]] = boxes_orig[:, [1, 3]].clip(0, lb.orig_h)
-        masks = masks_to_original(protos[0] if protos is not None else None, coeffs, boxes, boxes_orig, lb,
-                                  self.mask_mode)
-        nonempty = masks.reshape(len(masks), -1).any(axis=1)
+        masks, nonempty = masks_to_original(protos[0] if protos is not None else None, coeffs, boxes, boxes_orig,
+                                            lb, self.mask_mode)
+        # Ultralytics drops empty masks; a box that lies entirely in the letterbox pad (zero size once clipped to the
+        # image) is dropped too: its mask would only be the clipped polygon's line on the image border.
+        nonempty &= (boxes_orig[:, 2] > boxes_orig[:, 0]) & (boxes_orig[:, 3] > boxes_orig[:, 1])
         if not nonempty.all():
-            log.debug("dropped %d detection(s) with an empty mask", int((~nonempty).sum()))
+            log.debug("dropped %d detection(s) with an empty mask or box", int((~nonempty).sum()))
         det = Detections(masks, boxes_orig.astype(np.float32), scores.astype(np.float32),
                          cls.astype(np.int32), dict(names))
         return det if nonempty.all() else det.subset(nonempty)

@@ -127,28 +127,40 @@ def simulate(out: Path, cfg, sessions: int = 2, seed: int = 0, frames: Optional[
     return [out / f"session_{k}" for k in range(sessions)]
 
 
+def session_states(sim, seed: int, sessions: int):
+    """The row and, per session, (state, previous state or None, fruits harvested since the previous session).
+
+    Exactly what :func:`simulate` renders for (simulation config, seed): tests rebuild the true fruit meshes with it
+    (``scene.fruit_mesh``; scene frame, map with gt_T_scene_from_world.txt).
+    """
+    from . import scene as sc
+
+    row = sc.generate_row(sim, _rng(seed, 1))
+    state = row.state
+    out = [(state, None, [])]
+    next_id = max([f.id for f in state.fruits], default=0) + 1
+    for k in range(1, sessions):
+        new, harvested = sc.evolve(row, state, _rng(seed, 2, k), next_id)
+        next_id = max([next_id - 1] + [f.id for f in new.fruits]) + 1
+        out.append((new, state, harvested))
+        state = new
+    return row, out
+
+
 def _simulate_into(stage: Path, cfg, sessions: int, seed: int, n_frames: int, contact_sheet: bool,
                    progress, total: int) -> list:
     from . import scene as sc
     from .render import NoiseModel, Renderer
 
     sim = cfg.simulation
-    row = sc.generate_row(sim, _rng(seed, 1))
+    row, evolution = session_states(sim, seed, sessions)
     width, height, K = sc.intrinsics(sim)
     T_base_cam = sc.base_from_camera(sim)
     noise = NoiseModel.from_config(sim)
     static = sc.static_parts(row)
-    state = row.state
-    prev_state = None
-    harvested: list = []
-    next_id = max([f.id for f in state.fruits], default=0) + 1
     sheets = []
     done = 0
-    for k in range(sessions):
-        if k > 0:
-            prev_state = state
-            state, harvested = sc.evolve(row, state, _rng(seed, 2, k), next_id)
-            next_id = max([next_id - 1] + [f.id for f in state.fruits]) + 1
+    for k, (state, prev_state, harvested) in enumerate(evolution):
         T_start = sc.start_offset(sim, _rng(seed, 4, k), k)
         poses_scene = sc.trajectory(sim, n_frames, _rng(seed, 3, k), T_start)
         T_scene_world = poses_scene[0].copy()
@@ -158,19 +170,19 @@ def _simulate_into(stage: Path, cfg, sessions: int, seed: int, n_frames: int, co
         folder = stage / f"session_{k}"
         writer = _SessionWriter(folder, cfg, K, width, height, T_base_cam, T_scene_world)
         sample_at = set(np.linspace(0, n_frames - 1, min(4, n_frames)).round().astype(int).tolist())
-        samples = []
-        for i in range(n_frames):
-            T_scene_cam = poses_scene[i] @ T_base_cam
-            r = renderer.render(T_scene_cam)
-            rgb, depth = noise.apply(r, _rng(seed, 5, k, i))
-            writer.frame(i, r, rgb, depth)
-            if contact_sheet and i in sample_at:
-                samples.append((rgb, depth, r.instance_ids.copy()))
-            done += 1
-            if progress is not None:
-                progress(done, total)
+        try:
+            for i in range(n_frames):
+                T_scene_cam = poses_scene[i] @ T_base_cam
+                r = renderer.render(T_scene_cam)
+                writer.frame(i, r, noise, _rng(seed, 5, k, i), renderer, T_scene_cam, contact_sheet and i in sample_at)
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+        except BaseException:
+            writer.abort()
+            raise
         writer.finish(poses_scene, state, prev_state, harvested, k)
-        sheets.append(samples)
+        sheets.append(writer.samples)
     return sheets
 
 
@@ -193,11 +205,47 @@ class _SessionWriter:
         self.visible_frames: dict[int, int] = {}
         self.max_pixels: dict[int, int] = {}
         self.gate = (cfg.dataset.depth_min_m, cfg.dataset.depth_max_m)
+        from concurrent.futures import ThreadPoolExecutor
 
-    def frame(self, i: int, r, rgb: np.ndarray, depth: np.ndarray) -> None:
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fruittrack-sim-writer")
+        self.pending: list = []
+        self.samples: list = []
+
+    def _wait(self, keep: int) -> None:
+        while len(self.pending) > keep:
+            self.pending.pop(0).result()
+
+    def abort(self) -> None:
+        """Stop the writer thread without raising its errors (the caller is already failing)."""
+        for f in self.pending:
+            f.cancel()
+        self.pool.shutdown(wait=True)
+        self.pending = []
+
+    def close(self) -> None:
+        """Wait for the frames in flight (raising their errors) and stop the writer thread."""
+        try:
+            self._wait(0)
+        finally:
+            for f in self.pending:
+                f.cancel()
+            self.pending = []
+            self.pool.shutdown(wait=True)
+
+    def frame(self, i: int, r, noise, rng: np.random.Generator, renderer, T_scene_cam: np.ndarray,
+              keep_sample: bool) -> None:
+        """Queue frame i: sensor noise, PNGs and ground-truth bookkeeping run in the (single) writer thread while
+        the next frame renders; at most two frames are in flight. Sequential, so the output is deterministic."""
+        self._wait(1)
+        self.pending.append(self.pool.submit(self._frame, i, r, noise, rng, renderer, T_scene_cam, keep_sample))
+
+    def _frame(self, i: int, r, noise, rng, renderer, T_scene_cam: np.ndarray, keep_sample: bool) -> None:
         from ..io import write_frame
 
+        rgb, depth = noise.apply(r, rng)
         write_frame(self.folder, f"{i:06d}", rgb, depth, DEPTH_SCALE, r.instance_ids)
+        if keep_sample:
+            self.samples.append((rgb, depth, r.instance_ids))
         counts = np.bincount(r.instance_ids.ravel())
         for fid in np.flatnonzero(counts[1:]) + 1:
             fid = int(fid)
@@ -207,13 +255,16 @@ class _SessionWriter:
         d = r.depth_m[::2, ::2]
         sel = (d >= self.gate[0]) & (d <= self.gate[1])
         if sel.any():
-            pts = r.points_scene[::2, ::2][sel].astype(np.float64)
-            pts = pts @ self.T_world_scene[:3, :3].T + self.T_world_scene[:3, 3]
-            self.vox.add(pts, r.instance_ids[::2, ::2][sel], rgb[::2, ::2][sel])
+            T = self.T_world_scene @ T_scene_cam
+            pts = renderer.points_cam(r.depth_m, 2)[sel].astype(np.float64)
+            pts = pts @ T[:3, :3].T + T[:3, 3]
+            colors = np.clip(np.rint(r.rgb[::2, ::2][sel] * 255), 0, 255).astype(np.uint8)
+            self.vox.add(pts, r.instance_ids[::2, ::2][sel], colors)
 
     def finish(self, poses_scene: np.ndarray, state, prev_state, harvested: list, k: int) -> None:
         from ..io import format_kitti_poses
 
+        self.close()
         poses_world = np.einsum("ij,fjk->fik", self.T_world_scene, poses_scene)
         poses_world[0] = np.eye(4)
         text = format_kitti_poses(poses_world)

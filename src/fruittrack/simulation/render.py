@@ -31,8 +31,9 @@ log = logging.getLogger(__name__)
 
 _LIGHT = np.array([0.35, -0.55, 0.76])
 _LIGHT = _LIGHT / np.linalg.norm(_LIGHT)
-_AMBIENT = 0.38
-_DIFFUSE = 0.72
+_LIGHT32 = _LIGHT.astype(np.float32)
+_AMBIENT = np.float32(0.38)
+_DIFFUSE = np.float32(0.72)
 _MISS_RGB = np.array([0.80, 0.84, 0.86])  # glasshouse roof / far background
 
 
@@ -41,7 +42,6 @@ class RenderOutput:
     depth_m: np.ndarray  # (H,W) float32 exact z along the optical axis, 0 = no hit
     instance_ids: np.ndarray  # (H,W) uint16, 0 = background
     rgb: np.ndarray  # (H,W,3) float32 0..1, noise-free shading
-    points_scene: np.ndarray  # (H,W,3) float32 hit points in the scene frame (undefined where depth is 0)
 
 
 class Renderer:
@@ -52,79 +52,104 @@ class Renderer:
 
         self.o3d = o3d
         self.width, self.height, self.K = int(width), int(height), np.asarray(K, float)
+        # All parts go into ONE geometry (one BVH: faster than thousands of small geometries); per-triangle tables
+        # give each triangle its part's instance id, albedo, specular weight and vertex normals.
         self.scene = o3d.t.geometry.RaycastingScene()
-        n = len(parts)
-        self.instance_of = np.zeros(n + 1, np.uint16)
-        self.albedo_of = np.zeros((n + 1, 3), np.float32)
-        self.specular_of = np.zeros(n + 1, np.float32)
-        self.albedo_of[n] = _MISS_RGB
-        tri_normals = []
-        offsets = np.zeros(n + 1, np.int64)
-        total = 0
-        for k, part in enumerate(parts):
-            v = np.ascontiguousarray(part.vertices, np.float32)
-            t = np.ascontiguousarray(part.triangles, np.uint32)
-            gid = self.scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(t))
-            if gid != k:  # geometry ids are assigned 0, 1, 2, ... in order of addition
-                raise RuntimeError(f"unexpected RaycastingScene geometry id {gid} for part {k}")
-            self.instance_of[k] = part.instance_id
-            self.albedo_of[k] = part.albedo
-            self.specular_of[k] = part.specular
+        verts, tris, tri_normals, inst, albedo, spec, smooth = [], [], [], [], [], [], []
+        base = 0
+        for part in parts:
+            nt = len(part.triangles)
+            verts.append(np.asarray(part.vertices, np.float64))
+            tris.append(np.asarray(part.triangles, np.int64) + base)
+            base += len(part.vertices)
             tri_normals.append(_triangle_vertex_normals(part.vertices, part.triangles, part.smooth))
-            offsets[k] = total
-            total += len(part.triangles)
-        self.offsets = offsets
-        self.tri_normals = np.concatenate(tri_normals).astype(np.float32) if tri_normals else np.zeros((0, 3, 3))
-        self.n_parts = n
-        self.n_triangles = total
+            inst.append(np.full(nt, part.instance_id, np.uint16))
+            albedo.append(np.tile(np.asarray(part.albedo, np.float32), (nt, 1)))
+            spec.append(np.full(nt, part.specular, np.float32))
+            smooth.append(np.full(nt, part.smooth, bool))
+        # One extra row at the end for rays that hit nothing.
+        self.instance_of = np.concatenate(inst + [np.zeros(1, np.uint16)])
+        self.albedo_of = np.concatenate(albedo + [_MISS_RGB[None].astype(np.float32)])
+        self.specular_of = np.concatenate(spec + [np.zeros(1, np.float32)])
+        self.smooth_of = np.concatenate(smooth + [np.zeros(1, bool)])
+        self.tri_normals = np.concatenate(tri_normals + [np.zeros((1, 3, 3))]).astype(np.float32)
+        fn = self.tri_normals.sum(axis=1)
+        self.face_normals = (fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+        self.face_light = self.face_normals @ _LIGHT32
+        all_v = np.concatenate(verts) if verts else np.zeros((0, 3))
+        all_t = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+        self.tri_v0 = all_v[all_t[:, 0]].astype(np.float32)
+        self.n_triangles = base_t = len(self.instance_of) - 1
+        self.n_parts = len(parts)
+        if base_t:
+            self.scene.add_triangles(o3d.core.Tensor(np.concatenate(verts).astype(np.float32)),
+                                     o3d.core.Tensor(np.concatenate(tris).astype(np.uint32)))
+        self.u_term = ((np.arange(self.width) - self.K[0, 2]) / self.K[0, 0]).astype(np.float32)
+        self.v_term = ((np.arange(self.height) - self.K[1, 2]) / self.K[1, 1]).astype(np.float32)
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
         self.dirs_cam = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1],
-                                  np.ones_like(u)], axis=-1).reshape(-1, 3)
+                                  np.ones_like(u)], axis=-1).reshape(-1, 3).astype(np.float32)
 
     def render(self, T_scene_cam: np.ndarray) -> RenderOutput:
         o3d = self.o3d
-        R, t = T_scene_cam[:3, :3], T_scene_cam[:3, 3]
-        dirs = self.dirs_cam @ R.T
-        rays = np.empty((len(dirs), 6), np.float32)
+        R = np.asarray(T_scene_cam[:3, :3], np.float32)
+        t = np.asarray(T_scene_cam[:3, 3], np.float32)
+        rays = np.empty((self.dirs_cam.shape[0], 6), np.float32)
         rays[:, :3] = t
-        rays[:, 3:] = dirs
-        ans = self.scene.cast_rays(o3d.core.Tensor(rays))
-        t_hit = ans["t_hit"].numpy()
-        hit = np.isfinite(t_hit)
-        gid = ans["geometry_ids"].numpy().astype(np.int64)
-        gid[~hit] = self.n_parts
-        prim = ans["primitive_ids"].numpy().astype(np.int64)
-        uv = ans["primitive_uvs"].numpy()
-        depth = np.where(hit, t_hit, 0.0).astype(np.float32)
-        # Smooth (interpolated vertex) normals where the part asks for it; face normals otherwise.
-        normals = np.zeros((len(dirs), 3), np.float32)
-        idx = self.offsets[gid[hit]] + prim[hit]
-        tn = self.tri_normals[idx]
-        b1, b2 = uv[hit, 0:1], uv[hit, 1:2]
-        n = (1 - b1 - b2) * tn[:, 0] + b1 * tn[:, 1] + b2 * tn[:, 2]
-        view = dirs[hit]
-        view = view / np.linalg.norm(view, axis=1, keepdims=True)
-        # Face the viewer (leaves are two-sided).
-        flip = np.sum(n * view, axis=1) > 0
-        n[flip] = -n[flip]
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
-        normals[hit] = n
-        albedo = self.albedo_of[gid]
-        lam = np.clip(normals @ _LIGHT, 0.0, None)
-        shade = np.where(hit, _AMBIENT + _DIFFUSE * lam, 1.0).astype(np.float32)
-        rgb = albedo * shade[:, None]
-        # Blinn-Phong highlight for glossy fruits and pipes.
-        spec = self.specular_of[gid]
-        sel = hit & (spec > 0)
-        if sel.any():
-            hvec = _LIGHT[None, :] - dirs[sel] / np.linalg.norm(dirs[sel], axis=1, keepdims=True)
-            hvec /= np.linalg.norm(hvec, axis=1, keepdims=True)
-            hl = np.clip(np.sum(normals[sel] * hvec, axis=1), 0, None) ** 40
-            rgb[sel] += (spec[sel] * hl)[:, None]
-        points = (rays[:, :3] + rays[:, 3:] * np.where(hit, t_hit, 0.0)[:, None]).astype(np.float32)
+        # Separable ray directions: R @ (a_u, b_v, 1) = a_u R0 + (b_v R1 + R2); no BLAS (a multithreaded BLAS on
+        # (N,3) @ (3,3) fights the raycaster's threads).
         H, W = self.height, self.width
-        return RenderOutput(depth.reshape(H, W), self.instance_of[gid].reshape(H, W),
-                            np.clip(rgb, 0, 1).astype(np.float32).reshape(H, W, 3), points.reshape(H, W, 3))
+        cols = self.u_term[:, None] * R[:, 0]  # (W,3)
+        rows = self.v_term[:, None] * R[:, 1] + R[:, 2]  # (H,3)
+        rays.reshape(H, W, 6)[:, :, 3:] = rows[:, None, :] + cols[None, :, :]
+        view = rays[:, 3:]
+        ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t_hit = ans["t_hit"].numpy()
+        # Misses have an invalid primitive id (2^32 - 1): clamp it onto the extra "miss" row of the tables.
+        g = np.minimum(ans["primitive_ids"].numpy(), np.uint32(self.n_triangles)).astype(np.intp)
+        depth = np.where(g < self.n_triangles, t_hit, np.float32(0)).astype(np.float32)
+        # Flat parts: one colour per triangle and frame (Lambert with the face turned toward the camera).
+        to_tri = self.tri_v0 - t
+        facing = np.where(np.einsum("ij,ij->i", self.face_normals[:-1], to_tri) < 0, np.float32(1), np.float32(-1))
+        sgn = np.append(facing, np.float32(1))
+        lam_t = np.clip(sgn * self.face_light, 0, None)
+        col_t = self.albedo_of * (_AMBIENT + _DIFFUSE * lam_t)[:, None]
+        col_t[-1] = self.albedo_of[-1]
+        rgb = np.take(col_t, g, axis=0)
+        # Smooth parts (fruits, stems, pipes): interpolated vertex normals per pixel, specular on fruits.
+        sm = np.flatnonzero(np.take(self.smooth_of, g))
+        if len(sm):
+            gs = g[sm]
+            uv = ans["primitive_uvs"].numpy()[sm]
+            t3 = np.take(self.tri_normals, gs, axis=0)
+            bary = np.empty((len(sm), 3), np.float32)
+            bary[:, 1:] = uv
+            bary[:, 0] = 1.0 - uv[:, 0] - uv[:, 1]
+            n = np.einsum("ij,ijk->ik", bary, t3)
+            n *= (sgn[gs] / np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-9))[:, None]
+            lam = np.clip(n[:, 0] * _LIGHT32[0] + n[:, 1] * _LIGHT32[1] + n[:, 2] * _LIGHT32[2], 0, None)
+            col = self.albedo_of[gs] * (_AMBIENT + _DIFFUSE * lam)[:, None]
+            spec = self.specular_of[gs]
+            sel = np.flatnonzero(spec > 0)
+            if len(sel):
+                vs = view[sm[sel]]
+                vs = vs / np.sqrt(np.einsum("ij,ij->i", vs, vs))[:, None]
+                hvec = _LIGHT32[None, :] - vs
+                hvec /= np.sqrt(np.einsum("ij,ij->i", hvec, hvec))[:, None]
+                x = np.clip(np.einsum("ij,ij->i", n[sel], hvec), 0, None)
+                x2 = x * x
+                x5 = x2 * x2 * x
+                x10 = x5 * x5
+                x20 = x10 * x10
+                col[sel] += (spec[sel] * (x20 * x20))[:, None]
+            rgb[sm] = col
+        np.clip(rgb, 0, 1, out=rgb)
+        return RenderOutput(depth.reshape(H, W), np.take(self.instance_of, g).reshape(H, W), rgb.reshape(H, W, 3))
+
+    def points_cam(self, depth_m: np.ndarray, stride: int = 1) -> np.ndarray:
+        """Camera-frame points (h,w,3) of a depth image (this renderer's rays), on every ``stride``-th pixel."""
+        d = self.dirs_cam.reshape(self.height, self.width, 3)[::stride, ::stride]
+        return d * depth_m[::stride, ::stride, None]
 
 
 def _triangle_vertex_normals(v: np.ndarray, t: np.ndarray, smooth: bool) -> np.ndarray:
@@ -183,8 +208,20 @@ class NoiseModel:
         keep &= ~(jump & (edge_draw < self.edge_hole_probability))
         depth = np.where(keep, np.maximum(noisy, 0.0), 0.0).astype(np.float32)
         exposure = np.float32(1.0 + 0.04 * rng.standard_normal())
-        noise = rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(self.color_std / 255.0)
-        return _to_uint8(rgb * exposure + noise), depth
+        noise = _noise_bank(rgb.size, rng) * np.float32(self.color_std / 255.0)
+        return _to_uint8(rgb * exposure + noise.reshape(rgb.shape)), depth
+
+
+_BANK: dict = {}
+
+
+def _noise_bank(size: int, rng: np.random.Generator) -> np.ndarray:
+    """``size`` standard normal values: a random window of a fixed bank (much cheaper than fresh draws per pixel)."""
+    bank = _BANK.get("bank")
+    if bank is None or len(bank) < 2 * size:
+        bank = _BANK["bank"] = np.random.default_rng(20240620).standard_normal(2 * size + 1, dtype=np.float32)
+    off = int(rng.integers(0, len(bank) - size))
+    return bank[off:off + size]
 
 
 def _to_uint8(rgb: np.ndarray) -> np.ndarray:

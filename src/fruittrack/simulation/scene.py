@@ -312,7 +312,7 @@ def _unit_sphere(resolution: int) -> tuple[np.ndarray, np.ndarray]:
     return _SPHERE_CACHE[resolution]
 
 
-def fruit_local_shape(f: Fruit, resolution: int = 14) -> tuple[np.ndarray, np.ndarray]:
+def fruit_local_shape(f: Fruit, resolution: int = 10) -> tuple[np.ndarray, np.ndarray]:
     """A sweet-pepper-like blocky lobed ellipsoid centred at its bounding-box centre, before scaling to size.
 
     Returns unit-size vertices whose mean bounding-box extent is 1 (scale by diameter_m) and triangles.
@@ -420,10 +420,10 @@ def static_parts(row: Row) -> list[MeshPart]:
     for k in range(len(row.row_y) - 1):
         mid = 0.5 * (row.row_y[k] + row.row_y[k + 1])
         pipe_ys += [(mid - 0.28, 0.10), (mid + 0.28, 0.10)]
-    pipe_ys.append((row.row_y[0] - 0.12, cfg.pot_height_m + 0.05))
+    pipe_ys.append((row.row_y[0] - 0.15, 0.12))
     for y, z in pipe_ys:
         v, t = _cylinder(np.array([x0, y, z]), np.array([x1, y, z]), 0.026, resolution=12, caps=False)
-        parts.append(MeshPart(v, t, np.array([0.78, 0.78, 0.80]), smooth=True, specular=0.25, kind="pipe"))
+        parts.append(MeshPart(v, t, np.array([0.78, 0.78, 0.80]), smooth=True, kind="pipe"))
     for p in row.plants:
         # Pot (dark plastic) with a rockwool block on top.
         v, t = _cylinder(p.base, p.base + np.array([0, 0, cfg.pot_height_m]), p.pot_radius_m, resolution=14)
@@ -440,7 +440,7 @@ def dynamic_parts(state: SceneState) -> list[MeshPart]:
     parts = []
     for leaf in state.leaves:
         v, t = _leaf_mesh(leaf)
-        parts.append(MeshPart(v, t, np.array([0.16, 0.38, 0.10]) * leaf.shade, smooth=True, kind="leaf"))
+        parts.append(MeshPart(v, t, np.array([0.16, 0.38, 0.10]) * leaf.shade, smooth=False, kind="leaf"))
     for f in state.fruits:
         v, t = fruit_mesh(f)
         parts.append(MeshPart(v, t, f.albedo, instance_id=f.id, smooth=True, specular=0.5, kind="fruit"))

@@ -1,0 +1,137 @@
+"""End-to-end ``fruittrack associate`` (issue: associate REF CUR)."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from fruittrack.cli import main
+from fruittrack.config import load_config
+from fruittrack.errors import AlignmentError
+from fruittrack.geometry import invert
+from fruittrack.io import Sequence, read_kitti_poses
+from fruittrack.outputs import read_map_output
+from fruittrack.pipeline import run_associate, run_map
+
+from helpers import DATA, association_scores, id_votes, majority
+
+
+def gt_T(seq_dir):
+    return np.loadtxt(seq_dir / "gt_T_scene_from_world.txt").reshape(4, 4)
+
+
+def ate_in_reference_frame(ref_dir, cur_dir, out) -> float:
+    """RMSE of the current trajectory against its ground truth mapped into the reference world frame."""
+    T = invert(gt_T(ref_dir)) @ gt_T(cur_dir)  # ref world <- cur world
+    gt = T @ Sequence(cur_dir).gt_poses
+    est = read_map_output(out).poses
+    return float(np.sqrt((np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1) ** 2).mean()))
+
+
+@pytest.fixture(scope="module")
+def ref_map(sim_pair, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "map0"
+    run_map(sim_pair[0], out, load_config())
+    return out
+
+
+@pytest.fixture(scope="module")
+def associated(sim_pair, ref_map, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cur") / "assoc1"
+    res = run_associate(ref_map, sim_pair[1], out, load_config())
+    return out, res
+
+
+def test_easy_regime_masks_precision_recall(sim_pair, ref_map, associated):
+    out, res = associated
+    s = association_scores(sim_pair[0], ref_map, sim_pair[1], out)
+    assert s["both"] >= 10
+    assert s["recall"] >= 0.97 and s["precision"] >= 0.97, s
+    assert s["new_gt_given_new_ids"] == s["new_gt"], s
+
+
+def test_associations_csv_statuses(sim_pair, ref_map, associated):
+    out, _ = associated
+    rows = list(csv.DictReader(open(out / "associations.csv")))
+    assert list(rows[0].keys()) == ["id", "status", "ref_x", "ref_y", "ref_z", "cur_x", "cur_y", "cur_z",
+                                    "displacement_m"]
+    status = {int(r["id"]): r["status"] for r in rows}
+    ref_votes, _ = id_votes(sim_pair[0], ref_map)
+    ref_ids = majority(ref_votes)
+    gt_cur = {int(r["id"]): r["status"] for r in csv.DictReader(open(sim_pair[1] / "gt_fruits.csv"))}
+    harvested = [g for g, s in gt_cur.items() if s == "harvested" and g in ref_ids]
+    assert harvested, "the fixture should harvest at least one mapped fruit"
+    for g in harvested:
+        assert status.get(ref_ids[g]) == "missing", g
+    ref_fruit_ids = set(read_map_output(ref_map).fruits.ids.tolist())
+    for fid, s in status.items():
+        assert (s == "new") == (fid not in ref_fruit_ids)
+    assert (out / "T_ref_from_cur.txt").is_file() and (out / "association.png").is_file()
+
+
+def test_trajectory_in_reference_frame(sim_pair, ref_map, associated):
+    out, _ = associated
+    assert ate_in_reference_frame(sim_pair[0], sim_pair[1], out) < 0.02
+
+
+def test_global_registration_recovers_large_start_offset(sim_pair, ref_map, tmp_path):
+    from fruittrack.simulation import simulate
+
+    sessions = simulate(tmp_path / "far", load_config(None, ["simulation.start_offset_m=0.5",
+                                                             "simulation.start_offset_deg=10"]),
+                        sessions=2, seed=3, frames=60, regime="easy", contact_sheet=False, overwrite=False,
+                        progress=None)
+    ref = tmp_path / "ref"
+    run_map(sessions[0], ref, load_config())
+    cfg = load_config(None, ["alignment.global_registration=true"])
+    out = tmp_path / "cur"
+    res = run_associate(ref, sessions[1], out, cfg)
+    assert res.extra["alignment"]["method"] == "global"
+    assert ate_in_reference_frame(sessions[0], sessions[1], out) < 0.03
+    # the paper's same-start assumption cannot hold here: refused, and no output is written
+    out2 = tmp_path / "cur2"
+    with pytest.raises(AlignmentError):
+        run_associate(ref, sessions[1], out2, load_config())
+    assert not out2.exists()
+
+
+@pytest.mark.skipif(not (DATA / "tum_fr1_xyz").is_dir(), reason="../shared/data/tum_fr1_xyz is absent")
+def test_unrelated_sequence_is_refused(ref_map, tmp_path, capsys):
+    out = tmp_path / "nope"
+    code = main(["-q", "associate", str(ref_map), str(DATA / "tum_fr1_xyz"), "--out", str(out),
+                 "--global-registration", "--segmenter", "color", "--set", "dataset.max_frames=5"])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and err.count("\n") == 0 and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_three_sessions_chain(tmp_path):
+    from fruittrack.simulation import simulate
+
+    sessions = simulate(tmp_path / "chain", load_config(), sessions=3, seed=5, frames=70, regime="easy",
+                        contact_sheet=False, overwrite=False, progress=None)
+    m0, a1, a2 = tmp_path / "m0", tmp_path / "a1", tmp_path / "a2"
+    run_map(sessions[0], m0, load_config())
+    run_associate(m0, sessions[1], a1, load_config())
+    run_associate(a1, sessions[2], a2, load_config())
+    ids = [majority(id_votes(s, o)[0]) for s, o in zip(sessions, (m0, a1, a2))]
+    in_all = set(ids[0]) & set(ids[1]) & set(ids[2])
+    assert len(in_all) >= 5
+    kept = [g for g in in_all if ids[0][g] == ids[1][g] == ids[2][g]]
+    assert len(kept) / len(in_all) >= 0.95, (len(kept), len(in_all))
+
+
+@pytest.mark.skipif(not (DATA / "grap_orchard").is_dir(), reason="../shared/data/grap_orchard is absent")
+def test_real_orchard_hour_later_keeps_all_ids(tmp_path):
+    sets = ["dataset.depth_min_m=0.3", "dataset.depth_max_m=3.0",
+            # camera frame = base frame here (y down): every point is a stable feature of the static scene
+            "alignment.stable_min_m=-100", "alignment.stable_max_m=100"]
+    ref, cur = tmp_path / "ref", tmp_path / "cur"
+    run_map(DATA / "grap_orchard" / "t121804", ref, load_config(None, sets))
+    run_associate(ref, DATA / "grap_orchard" / "t123505", cur, load_config(None, sets))
+    ref_ids = majority(id_votes(DATA / "grap_orchard" / "t121804", ref, 0.3, 3.0)[0])
+    cur_ids = majority(id_votes(DATA / "grap_orchard" / "t123505", cur, 0.3, 3.0)[0])
+    assert len(ref_ids) == 28 and len(cur_ids) == 28
+    assert all(cur_ids[g] == ref_ids[g] for g in ref_ids)

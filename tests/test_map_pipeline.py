@@ -1,0 +1,130 @@
+"""End-to-end ``fruittrack map`` on simulated and real data (issue: map SEQ)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from fruittrack.cli import main
+from fruittrack.config import load_config
+from fruittrack.io import Sequence
+from fruittrack.outputs import read_map_output
+from fruittrack.pipeline import run_map
+
+from helpers import DATA, id_votes
+
+
+@pytest.fixture(scope="module")
+def mapped(sim_pair, tmp_path_factory):
+    out = tmp_path_factory.mktemp("map") / "s0"
+    res = run_map(sim_pair[0], out, load_config())
+    return sim_pair[0], out, res
+
+
+def final_position_error(seq_dir, out):
+    seq = Sequence(seq_dir)
+    est = read_map_output(out).poses
+    gt = seq.gt_poses
+    travelled = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum()
+    return float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3])), float(travelled)
+
+
+def test_masks_segmenter_one_id_per_fruit_and_low_drift(mapped):
+    seq_dir, out, res = mapped
+    gt2pred, pred2gt = id_votes(seq_dir, out)
+    seen3 = [g for g, c in gt2pred.items() if sum(c.values()) >= 3]
+    one_id = [g for g in seen3 if len(gt2pred[g]) == 1]
+    assert len(seen3) >= 10
+    assert len(one_id) / len(seen3) >= 0.99, {g: dict(gt2pred[g]) for g in seen3 if len(gt2pred[g]) > 1}
+    assert all(len(c) == 1 for c in pred2gt.values()), "an id covers two fruits"
+    err, dist = final_position_error(seq_dir, out)
+    assert err < 0.01 * dist, (err, dist)
+
+
+def test_outputs_are_complete_and_consistent(mapped):
+    seq_dir, out, res = mapped
+    for name in ("map.ply", "map.npz", "poses.txt", "fruits.csv", "config.yaml", "summary.json", "map.png"):
+        assert (out / name).is_file(), name
+    seq = Sequence(seq_dir)
+    assert sorted(p.stem for p in (out / "masks").iterdir()) == seq.stems
+    m = read_map_output(out)
+    assert len(m.poses) == len(seq)
+    ids_in_map = set(np.unique(m.labels[m.labels > 0]).tolist())
+    assert ids_in_map <= set(m.fruits.ids.tolist())
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == len(seq) and summary["fruits"] == len(m.fruits)
+    assert {"segmentation", "odometry", "tracking", "mapping"} <= set(summary["stage_ms"])
+    assert load_config(out / "config.yaml") == load_config()
+
+
+def test_deterministic_outputs(sim_pair, mapped, tmp_path):
+    seq_dir, out, _ = mapped
+    out2 = tmp_path / "again"
+    run_map(seq_dir, out2, load_config())
+    for name in ("map.ply", "poses.txt", "fruits.csv"):
+        assert (out / name).read_bytes() == (out2 / name).read_bytes(), name
+    for p in (out / "masks").iterdir():
+        assert p.read_bytes() == (out2 / "masks" / p.name).read_bytes()
+
+
+def test_given_poses_mode_reproduces_poses(sim_pair, tmp_path):
+    seq = Sequence(sim_pair[0])
+    out = tmp_path / "given"
+    run_map(sim_pair[0], out, load_config(None, ["odometry.mode=given", "dataset.max_frames=20"]))
+    np.testing.assert_allclose(read_map_output(out).poses, seq.poses[:20] @ np.linalg.inv(seq.poses[0]), atol=1e-9)
+
+
+def test_cli_end_to_end_and_bad_input(sim_pair, tmp_path, capsys):
+    out = tmp_path / "cli"
+    assert main(["-q", "map", str(sim_pair[0]), "--out", str(out), "--set", "dataset.max_frames=15"]) == 0
+    assert "15 frames" in capsys.readouterr().out
+    # existing output is refused, not overwritten
+    assert main(["-q", "map", str(sim_pair[0]), "--out", str(out)]) == 1
+    assert "exists" in capsys.readouterr().err
+    # a broken copy: depth of the wrong size in the middle of the run -> no output folder at all
+    broken = tmp_path / "broken"
+    shutil.copytree(sim_pair[0], broken)
+    import cv2
+
+    cv2.imwrite(str(broken / "depth" / "000005.png"), np.zeros((10, 10), np.uint16))
+    out2 = tmp_path / "out2"
+    assert main(["-q", "map", str(broken), "--out", str(out2), "--set", "dataset.max_frames=15"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "000005.png" in err and err.count("\n") == 0 and "Traceback" not in err
+    assert not out2.exists() and not any(p.name.startswith(".out2") for p in tmp_path.iterdir())
+    (broken / "params.yaml").unlink()
+    assert main(["-q", "map", str(broken), "--out", str(out2)]) == 1
+    assert "params.yaml" in capsys.readouterr().err
+
+
+def test_no_fruit_gives_valid_empty_map(sim_pair, tmp_path, caplog):
+    empty_masks = tmp_path / "none"
+    empty_masks.mkdir()
+    seq = Sequence(sim_pair[0])
+    from fruittrack.io import write_label_png
+
+    for stem in seq.stems[:8]:
+        write_label_png(empty_masks / f"{stem}.png", np.zeros((seq.camera.height, seq.camera.width), np.int32))
+    out = tmp_path / "empty"
+    res = run_map(sim_pair[0], out, load_config(None, ["dataset.max_frames=8", f"segmentation.masks_dir={empty_masks}"]))
+    assert res.fruits == 0 and "no fruit" in caplog.text
+    m = read_map_output(out)
+    assert len(m.fruits) == 0 and (m.labels == 0).all() and len(m.points) > 100
+
+
+@pytest.mark.skipif(not (DATA / "grap_orchard").is_dir(), reason="../shared/data/grap_orchard is absent")
+def test_real_orchard_frame_fruits_and_ball_sizes(tmp_path):
+    out = tmp_path / "orchard"
+    # Azure Kinect 1.0-2.0 m from the trees: the glasshouse gate (0.4-1.0 m) does not fit, so widen it.
+    cfg = load_config(None, ["dataset.depth_min_m=0.3", "dataset.depth_max_m=3.0"])
+    run_map(DATA / "grap_orchard" / "t121804", out, cfg)
+    fruits = read_map_output(out).fruits
+    assert len(fruits) == 28
+    votes, _ = id_votes(DATA / "grap_orchard" / "t121804", out, 0.3, 3.0)
+    diam = dict(zip(fruits.ids.tolist(), fruits.diameter_m))
+    ball60, ball120 = diam[votes[18].most_common(1)[0][0]], diam[votes[19].most_common(1)[0][0]]
+    assert abs(ball60 - 0.060) < 0.15 * 0.060, ball60
+    assert abs(ball120 - 0.120) < 0.15 * 0.120, ball120
