@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .tracking import (Centers3DTracker, FrameObservations, TrackBook, greedy_one_to_one, merge_fragments,
-                       pairwise_distances)
+from .tracking import (Centers3DTracker, FrameObservations, PreviousFrameTracker, TrackBook, box_centers, box_iou,
+                       greedy_one_to_one, merge_fragments, pairwise_distances)
 
 log = logging.getLogger(__name__)
 
@@ -80,8 +80,6 @@ class InterSessionAssociator:
             rid = int(self.ref_ids[c])
             self._ref_db[c] = obs.centroids_world[r]
             args = (obs.frame_index, obs.centroids_world[r], obs.diameters_m[r], not obs.touches_border[r])
-            if rid not in self._ref_book.tracks:
-                self._ref_book.tracks[rid] = _empty_track(rid, obs.centroids_world[r], obs.frame_index)
             self._ref_book.observe(rid, *args)
             ids[r] = rid
         rest = np.array(sorted(set(range(len(obs))) - {r for r, _ in pairs}), dtype=np.int64)
@@ -136,7 +134,79 @@ class InterSessionAssociator:
         return AssociationResult(lut, final, status, missing, fruit_tracks)
 
 
-def _empty_track(tid: int, centroid: np.ndarray, frame: int):
-    from .tracking import Track
+@dataclass
+class ReferenceFrames:
+    """Per-frame boxes and ids of the reference run, for the 2D baselines (read from REF/masks)."""
 
-    return Track(tid, np.array(centroid, dtype=np.float64), first_frame=frame)
+    poses: np.ndarray  # (F,4,4) world_from_base of the reference run
+    boxes: list  # per frame (k,4) xyxy
+    ids: list  # per frame (k,)
+
+    def nearest(self, T_world_from_base: np.ndarray) -> int:
+        """The reference frame whose pose is closest in Frobenius norm of the 4x4 difference (reference code)."""
+        return int(np.argmin(np.linalg.norm((self.poses - T_world_from_base[None]).reshape(len(self.poses), -1),
+                                            axis=1)))
+
+
+def read_reference_frames(ref_root, poses: np.ndarray, stems: list) -> ReferenceFrames:
+    from pathlib import Path
+
+    from .io import read_label_png
+    from .segmentation.base import detections_from_label_image
+
+    boxes, ids = [], []
+    for stem in stems:
+        det, lab = detections_from_label_image(read_label_png(Path(ref_root) / "masks" / f"{stem}.png"))
+        boxes.append(det.boxes_xyxy.astype(np.float64))
+        ids.append(lab.astype(np.int64))
+    return ReferenceFrames(np.asarray(poses), boxes, ids)
+
+
+class Inter2DAssociator:
+    """The paper's 2D baselines across sessions (Table IV): boxes of the current frame are matched to the boxes
+    of the nearest reference frame (by pose), by centre distance (``centers2d``) or box IoU (``iou``); the rest
+    by the same rule against the previous frame, else a new id above every reference id."""
+
+    def __init__(self, method: str, ref_frames: ReferenceFrames, ref_ids: np.ndarray, gate_px: float,
+                 min_iou: float, update: str = "overwrite"):
+        if method not in ("centers2d", "iou"):
+            raise ValueError(f"unknown 2D association method {method!r}")
+        self.method, self.ref = method, ref_frames
+        self.gate_px, self.min_iou = gate_px, min_iou
+        self.ref_ids = np.asarray(ref_ids, np.int64)
+        self.first_new_id = int(self.ref_ids.max()) + 1 if len(self.ref_ids) else 1
+        self.book = TrackBook(update, first_id=self.first_new_id)
+        self._prev_boxes = np.zeros((0, 4))
+        self._prev_ids = np.zeros(0, np.int64)
+
+    def _pairs(self, a: np.ndarray, b: np.ndarray) -> list:
+        if self.method == "centers2d":
+            return greedy_one_to_one(pairwise_distances(box_centers(a), box_centers(b)), self.gate_px)
+        return greedy_one_to_one(1.0 - box_iou(a, b), 1.0 - self.min_iou)
+
+    def step(self, obs: FrameObservations) -> np.ndarray:
+        ids = np.zeros(len(obs), np.int64)
+        j = self.ref.nearest(obs.T_world_from_base)
+        for r, c in self._pairs(obs.boxes_xyxy, self.ref.boxes[j]):
+            ids[r] = self.ref.ids[j][c]
+        rest = np.flatnonzero(ids == 0)
+        taken = set(ids[ids > 0].tolist())
+        for r, c in self._pairs(obs.boxes_xyxy[rest], self._prev_boxes):
+            if int(self._prev_ids[c]) not in taken:
+                ids[rest[r]] = self._prev_ids[c]
+                taken.add(int(self._prev_ids[c]))
+        for k in range(len(obs)):
+            args = (obs.frame_index, obs.centroids_world[k], obs.diameters_m[k], not obs.touches_border[k])
+            if ids[k] == 0:
+                ids[k] = self.book.new(*args)
+            else:
+                self.book.observe(int(ids[k]), *args)
+        self._prev_boxes, self._prev_ids = obs.boxes_xyxy.copy(), ids.copy()
+        return ids
+
+    def finish(self) -> AssociationResult:
+        groups = {tid: [t] for tid, t in self.book.tracks.items()}
+        status = {tid: ("matched" if tid < self.first_new_id else "new") for tid in groups}
+        found = {tid for tid, st in status.items() if st == "matched"}
+        missing = np.array([i for i in self.ref_ids if int(i) not in found], dtype=np.int64)
+        return AssociationResult({}, np.array(sorted(groups), dtype=np.int64), status, missing, groups)

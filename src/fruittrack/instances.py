@@ -19,11 +19,12 @@ from .segmentation.base import Detections
 from .tracking import FrameObservations
 
 
-def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_world_from_cam: np.ndarray,
-                      frame_index: int, depth_min_m: float, depth_max_m: float,
+def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_world_from_base: np.ndarray,
+                      T_base_from_cam: np.ndarray, frame_index: int, depth_min_m: float, depth_max_m: float,
                       border_px: int = 2) -> tuple[FrameObservations, np.ndarray]:
     """Detections of one frame -> (observations of the kept instances, indices of the kept detections)."""
     h, w = depth_m.shape
+    T_world_from_cam = T_world_from_base @ T_base_from_cam
     keep, cents, diams, border = [], [], [], []
     f = 0.5 * (K[0, 0] + K[1, 1])
     for k in range(len(det)):
@@ -55,6 +56,7 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
         det.masks[keep_idx],
         np.array(diams, dtype=np.float64),
         np.array(border, dtype=bool),
+        T_world_from_base,
     )
     return obs, keep_idx
 

@@ -154,7 +154,7 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
         if i == 0 and on_first_frame is not None:
             on_first_frame(transform(T, pts_base))
         with timer("tracking"):
-            obs, keep = observe_instances(det, frame.depth_m, cam.K, T @ cam.T_base_from_cam, i, d.depth_min_m,
+            obs, keep = observe_instances(det, frame.depth_m, cam.K, T, cam.T_base_from_cam, i, d.depth_min_m,
                                           d.depth_max_m)
             ids = tracker.step(obs)
             labels_img = paint_labels(obs.masks, ids, det.scores[keep], frame.depth_m.shape)
@@ -310,13 +310,25 @@ def check_alignment(points_world: np.ndarray, ref_tree, max_dist_m: float, min_f
     return fitness
 
 
+def make_associator(cfg: Config, ref):
+    """Factory: the 3D rule of seed 000 (Sec. III-E) or, with ``tracking.method`` centers2d / iou, the paper's
+    2D baselines against the nearest reference frame (Table IV)."""
+    from .association import Inter2DAssociator, InterSessionAssociator, read_reference_frames
+
+    t = cfg.tracking
+    if t.method == "centers3d":
+        return InterSessionAssociator(ref.fruits.ids, ref.fruits.centroids, cfg.association.ref_gate_m, t.gate_m,
+                                      t.update, cfg.association.final_assignment, t.merge_fragments)
+    frames = read_reference_frames(ref.root, ref.poses, ref.stems)
+    return Inter2DAssociator(t.method, frames, ref.fruits.ids, t.gate_px, t.min_iou, t.update)
+
+
 def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrite: bool = False,
                   progress: Progress = None) -> RunResult:
     """``fruittrack associate``: a later session registered to the reference map, with the reference ids."""
     from scipy.spatial import cKDTree
 
     from .alignment import stable_mask
-    from .association import InterSessionAssociator
     from .io import write_png
     from .visualize import View, render_association
 
@@ -332,9 +344,7 @@ def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrit
         align_info["first_frame_fitness"] = round(check_alignment(
             points_world, ref_tree, 3 * cfg.odometry.frame_voxel_size_m, a.min_fitness, seq.root), 4)
 
-    assoc = InterSessionAssociator(ref.fruits.ids, ref.fruits.centroids, cfg.association.ref_gate_m,
-                                   cfg.tracking.gate_m, cfg.tracking.update, cfg.association.final_assignment,
-                                   cfg.tracking.merge_fragments)
+    assoc = make_associator(cfg, ref)
     with atomic_output_dir(out, overwrite) as stage:
         run = run_session(seq, stage / "masks", cfg, assoc, T_ref_from_cur, static_points_world=stable,
                           progress=progress, on_first_frame=first_frame_check)

@@ -25,6 +25,7 @@ class FrameObservations:
     masks: np.ndarray  # (K,H,W) bool
     diameters_m: np.ndarray  # (K,) size estimate per detection, nan if unknown
     touches_border: np.ndarray  # (K,) bool: box touches the image border (partial view)
+    T_world_from_base: np.ndarray | None = None  # (4,4) pose of the frame
 
     def __len__(self) -> int:
         return len(self.centroids_world)
@@ -103,6 +104,10 @@ class TrackBook:
         return tid
 
     def observe(self, tid: int, frame: int, centroid: np.ndarray, diameter: float, complete: bool) -> None:
+        """Add an observation to fruit ``tid`` (created if it is not in the book yet)."""
+        if tid not in self.tracks:
+            self.tracks[tid] = Track(tid, np.array(centroid, dtype=np.float64), first_frame=frame)
+            self.next_id = max(self.next_id, tid + 1)
         t = self.tracks[tid]
         n = len(t.observations)
         if n and self.update == "cma":
