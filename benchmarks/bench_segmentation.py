@@ -61,56 +61,67 @@ def med(xs):
 
 def bench_onnx(model: Path, paths: list[Path], threads: int, conf: float, mask_mode: str, repeat: int,
                warmup: int = 2) -> dict:
-    """Each of ``repeat`` rounds runs: a sequential pass with the per-stage split, then segment_stream without and
-    with prefetch. Stage times are medians over frames; every figure is the best (lowest) round, to damp the noise
-    of other processes on the machine."""
+    """``repeat`` sequential passes with the per-stage split, then segment_stream without and with prefetch in
+    alternating bursts. Other processes on the machine add noise, so every figure is given twice: the median and the
+    minimum (the machine's best case); stream figures are ms per frame of a whole burst, reading included."""
     from fruittrack.segmentation.onnx_yolo import YoloOnnxSegmenter
 
     seg = YoloOnnxSegmenter(model, conf_threshold=conf, threads=threads, mask_mode=mask_mode)
     for f in frames_from(paths[:warmup]):
         seg(f)
-    rounds = []
+    acc: dict[str, list[float]] = {k: [] for k in ("read_ms", "preprocess_ms", "inference_ms", "postprocess_ms",
+                                                   "sequential_ms", "sequential_cpu_ms", "stream_prefetch0_ms",
+                                                   "stream_prefetch2_ms")}
+    ndet = []
     for _ in range(repeat):
-        read_ms, pre, inf, post, ndet = [], [], [], [], []
-        t_all = time.perf_counter()
         for p in paths:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             rgb = read_rgb(p)
-            read_ms.append((time.perf_counter() - t0) * 1e3)
+            acc["read_ms"].append((time.perf_counter() - t0) * 1e3)
             det = seg(rgb)
-            pre.append(seg.last_timing["preprocess_ms"])
-            inf.append(seg.last_timing["inference_ms"])
-            post.append(seg.last_timing["postprocess_ms"])
+            acc["sequential_ms"].append((time.perf_counter() - t0) * 1e3)
+            acc["sequential_cpu_ms"].append((time.process_time() - c0) * 1e3)
+            for k in ("preprocess_ms", "inference_ms", "postprocess_ms"):
+                acc[k].append(seg.last_timing[k])
             ndet.append(len(det))
-        r = {"detections_per_frame": med(ndet), "read_ms": med(read_ms), "preprocess_ms": med(pre),
-             "inference_ms": med(inf), "postprocess_ms": med(post),
-             "sequential_ms_per_frame": round((time.perf_counter() - t_all) * 1e3 / len(paths), 2)}
-        for prefetch in (0, 2):
+            del det
+    # Prefetch on/off in alternating bursts of the same frames (order swapped every pair), so that load from other
+    # processes hits both alike; the gain is the median of the paired ratios.
+    burst = min(len(paths), 10)
+    pair_gain = []
+    for b in range(repeat * max(len(paths) // burst, 1)):
+        times = {}
+        for prefetch in ((0, 2) if b % 2 == 0 else (2, 0)):
             t0 = time.perf_counter()
-            n = sum(1 for _ in seg.segment_stream(frames_from(paths), prefetch=prefetch))
-            r[f"stream_prefetch{prefetch}_ms_per_frame"] = round((time.perf_counter() - t0) * 1e3 / n, 2)
-        rounds.append(r)
-    out = {k: min(r[k] for r in rounds) for k in rounds[0]}
-    out["prefetch_gain_pct"] = round(
-        100 * (1 - out["stream_prefetch2_ms_per_frame"] / out["stream_prefetch0_ms_per_frame"]), 1)
-    out["rounds"] = rounds
+            n = sum(1 for _ in seg.segment_stream(frames_from(paths[:burst]), prefetch=prefetch))
+            times[prefetch] = (time.perf_counter() - t0) * 1e3 / n
+            acc[f"stream_prefetch{prefetch}_ms"].append(times[prefetch])
+        pair_gain.append(100 * (1 - times[2] / times[0]))
+    out: dict = {"detections_per_frame": med(ndet)}
+    for k, v in acc.items():
+        out[k] = {"median": med(v), "min": round(min(v), 2)}
+    out["prefetch_gain_pct"] = {"median": med(pair_gain), "min": round(min(pair_gain), 1),
+                                "max": round(max(pair_gain), 1), "pairs": len(pair_gain)}
     out["peak_rss_mb"] = round(peak_rss_mb(), 1)
     return out
 
 
-def bench_color(paths: list[Path]) -> dict:
+def bench_color(paths: list[Path], repeat: int) -> dict:
     from fruittrack.segmentation.color import ColorSegmenter
 
     seg = ColorSegmenter()
     seg(read_rgb(paths[0]))
     ms, ndet = [], []
-    for p in paths:
-        rgb = read_rgb(p)
-        t0 = time.perf_counter()
-        det = seg(rgb)
-        ms.append((time.perf_counter() - t0) * 1e3)
-        ndet.append(len(det))
-    return {"segment_ms": med(ms), "detections_per_frame": med(ndet), "peak_rss_mb": round(peak_rss_mb(), 1)}
+    for _ in range(repeat):
+        for p in paths:
+            rgb = read_rgb(p)
+            t0 = time.perf_counter()
+            det = seg(rgb)
+            ms.append((time.perf_counter() - t0) * 1e3)
+            ndet.append(len(det))
+            del det
+    return {"segment_ms": {"median": med(ms), "min": round(min(ms), 2)}, "detections_per_frame": med(ndet),
+            "peak_rss_mb": round(peak_rss_mb(), 1)}
 
 
 def main() -> int:
@@ -154,7 +165,7 @@ def main() -> int:
         for name, paths in sets.items():
             results[name] = {"onnx": bench_onnx(args.model, paths, args.cores, args.conf, args.mask_mode,
                                                args.repeat),
-                             "color": bench_color(paths)}
+                             "color": bench_color(paths, args.repeat)}
         load_after = os.getloadavg()
 
     record = {
@@ -169,17 +180,20 @@ def main() -> int:
                     "loadavg_1min_before_after": [round(load_before[0], 2), round(load_after[0], 2)]},
         "results": results,
     }
-    print(f"{'input':>10} {'dets':>5} {'read':>7} {'pre':>7} {'infer':>7} {'post':>7} {'seq/fr':>8} "
-          f"{'prefetch/fr':>11} {'gain':>6} {'color':>7} {'RSS MB':>7}")
+    cols = ("read_ms", "preprocess_ms", "inference_ms", "postprocess_ms", "stream_prefetch0_ms", "stream_prefetch2_ms")
+    print(f"{'input':>10} {'stat':>6} {'dets':>5} {'read':>7} {'pre':>7} {'infer':>7} {'post':>7} {'no-pref':>8} "
+          f"{'prefetch':>8} {'gain%':>6} {'color':>7} {'RSS MB':>7}")
     for name, r in results.items():
         o, c = r["onnx"], r["color"]
-        print(f"{name:>10} {o['detections_per_frame']:>5} {o['read_ms']:>7} {o['preprocess_ms']:>7} "
-              f"{o['inference_ms']:>7} {o['postprocess_ms']:>7} {o['stream_prefetch0_ms_per_frame']:>8} "
-              f"{o['stream_prefetch2_ms_per_frame']:>11} {o['prefetch_gain_pct']:>5}% {c['segment_ms']:>7} "
-              f"{o['peak_rss_mb']:>7}")
-    print(f"(ms; seq/fr and prefetch/fr: wall time per frame of segment_stream without / with prefetch, reading "
-          f"included; stages: medians; best of {args.repeat} rounds; load average {load_before[0]:.2f} -> "
-          f"{load_after[0]:.2f})")
+        for stat in ("median", "min"):
+            vals = " ".join(f"{o[k][stat]:>{8 if k.startswith('stream') else 7}}" for k in cols)
+            gain = o["prefetch_gain_pct"]["median" if stat == "median" else "max"]
+            print(f"{name:>10} {stat:>6} {o['detections_per_frame']:>5} {vals} {gain:>6} "
+                  f"{c['segment_ms'][stat]:>7} {o['peak_rss_mb']:>7}")
+    print(f"(ms per frame; no-pref / prefetch: segment_stream without / with prefetch, reading included, in paired "
+          f"bursts; gain%: median (row 'min': largest) of the paired gains; {args.frames} frames x {args.repeat} "
+          f"rounds; load average "
+          f"{load_before[0]:.2f} -> {load_after[0]:.2f})")
     if not args.no_save:
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
         records = []

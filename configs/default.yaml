@@ -9,6 +9,7 @@ dataset:
   max_frames: -1
   noise_sigma_m: 0.0
   noise_invalid_fraction: 0.0
+  prefetch_frames: 2
 segmentation:
   method: masks
   masks_dir: null
@@ -40,18 +41,20 @@ segmentation:
     neck_ratio: 0.8
 odometry:
   mode: icp
+  residual: point_to_plane
   voxel_size_m: 0.01
   frame_voxel_size_m: 0.015
   max_points_per_voxel: 5
   local_map_radius_m: 3.0
-  initial_threshold_m: 2.0
-  min_motion_m: 0.01
+  initial_threshold_m: 0.1
+  min_motion_m: 0.001
   max_iterations: 500
   convergence_eps: 0.0001
   max_correction_m: 0.25
   max_correction_deg: 15.0
   min_points: 50
   min_fitness: 0.1
+  initial_guess: constant_velocity
 tracking:
   method: centers3d
   gate_m: 0.0707

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 SIM_ROW_LENGTH_M = 2.0
-SIM_FRAMES = 120
+SIM_FRAMES = 100
 SIM_SEED = 0
 
 
@@ -31,7 +31,7 @@ def _simulate(tmp_path_factory, name: str, noise: bool) -> list[Path]:
 
 @pytest.fixture(scope="session")
 def sim_pair(tmp_path_factory) -> list[Path]:
-    """Two sessions (noise on) of a 2 m simulated row, 120 frames each: [session_0, session_1] folders."""
+    """Two sessions (noise on) of a 2 m simulated row, 100 frames each: [session_0, session_1] folders."""
     return _simulate(tmp_path_factory, "sim_pair", noise=True)
 
 

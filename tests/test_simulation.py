@@ -12,7 +12,7 @@ import pytest
 from fruittrack.cli import main
 from fruittrack.config import Config, load_config
 from fruittrack.geometry import backproject, rotation_angle_deg, transform
-from fruittrack.io import Sequence, read_label_png
+from fruittrack.io import Sequence
 
 open3d = pytest.importorskip("open3d")
 
@@ -27,7 +27,8 @@ def _fruits(session: Path) -> dict[int, dict]:
 
 
 def _visibility(session: Path) -> dict[int, dict]:
-    return {int(r["id"]): {k: int(v) for k, v in r.items()} for r in csv.DictReader(open(session / "gt_visibility.csv"))}
+    rows = csv.DictReader(open(session / "gt_visibility.csv"))
+    return {int(r["id"]): {k: int(v) for k, v in r.items()} for r in rows}
 
 
 def _S(session: Path) -> np.ndarray:
@@ -154,7 +155,7 @@ def test_noisy_depth_is_close_but_not_exact(sim_pair, sim_pair_clean):
     assert abs(np.median(err)) < 0.001
     holes = ((d == 0) & (c > 0)).mean()
     assert 0.01 < holes < 0.15  # random holes and holes at depth jumps
-    assert (Sequence(sim_pair_clean[0]).read_depth(10) > 0).mean() > 0.97
+    assert not ((c == 0) & (d > 0)).any()  # without noise, 0 only where no surface was hit
     # Colour noise: the same pixel differs between the noisy and the clean render.
     assert np.abs(a.read_rgb(10).astype(int) - b.read_rgb(10).astype(int)).mean() > 1.0
     # The noisy and clean runs share the scene and trajectory.
@@ -330,8 +331,9 @@ def test_bad_arguments_one_line_errors(tmp_path, capsys, args, code, needle):
     out = tmp_path / "out"
     assert main(["simulate", str(out), "--frames", "2"] + args) == code
     err = capsys.readouterr().err.strip()
-    assert needle in err and "Traceback" not in err
-    assert len(err.splitlines()) <= 3 and not out.exists()
+    assert "Traceback" not in err and not out.exists()
+    last = err.splitlines()[-1]  # click prints its usage lines before the one error line of usage errors
+    assert needle in last and last.startswith("Error:" if code == 2 else "fruittrack: error:")
 
 
 def test_unwritable_and_existing_outputs(tmp_path, capsys):

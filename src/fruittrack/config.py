@@ -33,6 +33,9 @@ class DatasetConfig:
     # pixels set invalid; noisy values are clipped to [0, max depth] as in the reference. Seeded by ``seed``.
     noise_sigma_m: float = 0.0
     noise_invalid_fraction: float = 0.0
+    # Frames read and segmented ahead in a background thread while the current one is registered and mapped
+    # (0 = everything in one thread). Same results either way.
+    prefetch_frames: int = 2
 
 
 @dataclass
@@ -62,7 +65,8 @@ class EmulatorConfig:
     """Ground truth degraded to a YOLO-like detector (seed 000 Table III: precision ~0.9, recall ~0.5)."""
 
     recall: float = 0.5
-    false_positives_per_frame: float = 0.15
+    # ~0.8 blobs per frame gives precision ~0.9 on the simulated rows (about 15 detectable fruits per frame)
+    false_positives_per_frame: float = 0.8
     mask_morph_px: int = 2
     box_jitter_px: float = 3.0
     min_visible_px: int = 30
@@ -106,24 +110,33 @@ class SegmentationConfig:
 class OdometryConfig:
     # "icp": frame-to-local-map ICP (Sec. III-A); "given": poses.txt of the sequence (mapping-only mode).
     mode: Literal["icp", "given"] = "icp"
+    # point_to_point: the paper's / KISS-ICP's residual. point_to_plane (default): same ICP, each correspondence
+    # weighted by the map normal (n n^T + 0.1 I); on the synthetic glasshouse row at stride 8 it cuts the drift from
+    # ~6-7 % to ~1 % of the distance (docs in odometry.py).
+    residual: Literal["point_to_plane", "point_to_point"] = "point_to_plane"
     # Reference: voxel_size = depth_max/100, frame downsampling 1.5 * voxel_size, 5 points per voxel.
     voxel_size_m: float = 0.01
     frame_voxel_size_m: float = 0.015
     max_points_per_voxel: int = 5
     # Reference: local_map_size = 3 * depth_max.
     local_map_radius_m: float = 3.0
-    # KISS-ICP adaptive threshold (reference: initial_threshold 2.0, min_motion_th 0.01).
-    initial_threshold_m: float = 2.0
-    min_motion_m: float = 0.01
+    # KISS-ICP adaptive threshold sigma (correspondences up to 3 sigma, kernel sigma / 3). The reference's values
+    # (initial 2.0 m, min_motion 0.01 m) are LiDAR-scale: at glasshouse speed almost no model error exceeds 1 cm,
+    # so sigma stays ~2 m and nothing is ever rejected. Scaled to a 1 m depth range instead:
+    initial_threshold_m: float = 0.1
+    min_motion_m: float = 0.001
     max_iterations: int = 500
     convergence_eps: float = 1.0e-4
-    # A frame whose correction from the constant-velocity guess exceeds these is treated as failed.
+    # A frame whose correction from the guess exceeds these is treated as failed (keeps the guess, not integrated).
     max_correction_m: float = 0.25
     max_correction_deg: float = 15.0
     # A frame with fewer valid points than this keeps the guess.
     min_points: int = 50
     # ... and so does a frame whose inlier fraction (points within 3 * frame_voxel_size_m of the map) is below this.
     min_fitness: float = 0.1
+    # Pre-ICP guess: constant_velocity (Sec. III-A) or features (ORB matches + depth + RANSAC between consecutive
+    # colour frames, for large motions; falls back to constant velocity when it finds too few inliers).
+    initial_guess: Literal["constant_velocity", "features"] = "constant_velocity"
 
 
 @dataclass
@@ -162,9 +175,12 @@ class AlignmentConfig:
     global_voxel_size_m: float = 0.02
     ransac_max_iterations: int = 100000
     ransac_confidence: float = 0.999
-    # Refuse an initial alignment below this ICP fitness or above this inlier RMSE.
+    # Refuse an initial alignment below this ICP fitness (overall and off the dominant plane, the floor) or above
+    # this inlier RMSE,
     min_fitness: float = 0.3
     max_rmse_m: float = 0.02
+    # ... or when an alternative transform (a plant spacing along the row, say) fits this fraction as well.
+    max_ambiguity: float = 0.8
 
 
 @dataclass

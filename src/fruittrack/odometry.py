@@ -35,6 +35,7 @@ Implementation choices (measured on 2 cores, see benchmarks/bench_odometry.py):
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -151,15 +152,79 @@ class AdaptiveThreshold:
 # --------------------------------------------------------------------------------------------- voxel map
 
 
+def _smallest_eigenvectors(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-form smallest eigenvalue and unit eigenvector of symmetric 3x3 matrices given by their 6 entries
+    ``cov = (xx, xy, xz, yy, yz, zz)`` (each (n,)); a vectorised replacement for a batched ``eigh``."""
+    xx, xy, xz, yy, yz, zz = cov
+    m = (xx + yy + zz) / 3.0
+    a, b, c = xx - m, yy - m, zz - m
+    p = (a * a + b * b + c * c + 2.0 * (xy * xy + xz * xz + yz * yz)) / 6.0
+    q = 0.5 * (a * (b * c - yz * yz) - xy * (xy * c - yz * xz) + xz * (xy * yz - b * xz))
+    sp = np.sqrt(np.maximum(p, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(p > 1e-300, q / np.maximum(sp * sp * sp, 1e-300), 0.0)
+    phi = np.arccos(np.clip(ratio, -1.0, 1.0)) / 3.0
+    lam = m + 2.0 * sp * np.cos(phi + 2.0 * np.pi / 3.0)  # the smallest of the three
+    r0 = np.stack([xx - lam, xy, xz], axis=1)
+    r1 = np.stack([xy, yy - lam, yz], axis=1)
+    r2 = np.stack([xz, yz, zz - lam], axis=1)
+    cands = np.stack([np.cross(r0, r1), np.cross(r0, r2), np.cross(r1, r2)], axis=1)  # (n,3,3)
+    nrm = np.einsum("ijk,ijk->ij", cands, cands)
+    best = np.argmax(nrm, axis=1)
+    ar = np.arange(len(lam))
+    v = cands[ar, best]
+    length = np.sqrt(nrm[ar, best])
+    ok = length > 0
+    v[ok] /= length[ok, None]
+    v[~ok] = 0.0
+    return lam, v
+
+
+def estimate_normals(support: np.ndarray, query: np.ndarray, radius: float, k: int = 8, min_neighbours: int = 5,
+                     max_curvature: float = 0.1, workers: int = 1) -> np.ndarray:
+    """Unit normals (sign arbitrary) of ``query`` points from the PCA of their ``k`` nearest ``support`` points
+    within ``radius``. Rows are zero where fewer than ``min_neighbours`` are found or the neighbourhood is not planar
+    (the "surface variation", smallest eigenvalue over the trace, above ``max_curvature``): those points keep the
+    point-to-point residual. The eigenvectors come in closed form (:func:`_smallest_eigenvectors`)."""
+    m = len(query)
+    out = np.zeros((m, 3))
+    if m == 0 or len(support) < min_neighbours:
+        return out
+    k = min(k, len(support))
+    d, i = cKDTree(support, balanced_tree=False, compact_nodes=False).query(
+        query, k=k, distance_upper_bound=radius, workers=workers)
+    if k == 1:
+        return out
+    valid = np.isfinite(d)
+    cnt = valid.sum(axis=1)
+    idx = np.flatnonzero(cnt >= min_neighbours)
+    if not len(idx):
+        return out
+    v = valid[idx]
+    c = cnt[idx].astype(np.float64)
+    nb = np.vstack([support, np.zeros((1, 3))])[i[idx]] - query[idx, None, :]  # centred on the query (stable)
+    nb[~v] = 0.0
+    x, y, z = nb[:, :, 0], nb[:, :, 1], nb[:, :, 2]
+    mx, my, mz = x.sum(1) / c, y.sum(1) / c, z.sum(1) / c
+    cov = ((x * x).sum(1) / c - mx * mx, (x * y).sum(1) / c - mx * my, (x * z).sum(1) / c - mx * mz,
+           (y * y).sum(1) / c - my * my, (y * z).sum(1) / c - my * mz, (z * z).sum(1) / c - mz * mz)
+    lam, vec = _smallest_eigenvectors(cov)
+    tr = cov[0] + cov[3] + cov[5]
+    planar = (tr > 0) & (lam <= max_curvature * tr)
+    out[idx[planar]] = vec[planar]
+    return out
+
+
 class VoxelStore:
-    """A voxel hash of points as numpy arrays: at most ``max_points_per_voxel`` points per voxel, first come first
-    kept. Voxels carry a serial number; a voxel dropped by :meth:`crop` is marked dead at once (O(voxels)) and its
-    points leave the point buffer at the next :meth:`compact`."""
+    """A voxel hash of points (and normals) as numpy arrays: at most ``max_points_per_voxel`` points per voxel, first
+    come first kept. Voxels carry a serial number; a voxel dropped by :meth:`crop` is marked dead at once
+    (O(voxels)) and its points leave the point buffer at the next :meth:`compact`."""
 
     def __init__(self, voxel_size_m: float, max_points_per_voxel: int):
         self.voxel_size = float(voxel_size_m)
         self.max_per_voxel = int(max_points_per_voxel)
         self._pts = np.empty((4096, 3))
+        self._nrm = np.empty((4096, 3))
         self._pserial = np.empty(4096, dtype=np.int64)
         self.n = 0
         self.vkeys = np.empty(0, dtype=np.int64)  # sorted
@@ -175,11 +240,15 @@ class VoxelStore:
         return self._pts[: self.n]
 
     @property
+    def normals(self) -> np.ndarray:
+        return self._nrm[: self.n]
+
+    @property
     def serials(self) -> np.ndarray:
         return self._pserial[: self.n]
 
-    def alive_points(self) -> np.ndarray:
-        return self.points[self.alive[self.serials]]
+    def alive_mask(self) -> np.ndarray:
+        return self.alive[self.serials]
 
     @property
     def n_voxels(self) -> int:
@@ -189,14 +258,15 @@ class VoxelStore:
         need = self.n + extra
         if need > len(self._pts):
             cap = max(need, 2 * len(self._pts))
-            pts = np.empty((cap, 3))
-            pts[: self.n] = self._pts[: self.n]
-            ser = np.empty(cap, dtype=np.int64)
-            ser[: self.n] = self._pserial[: self.n]
-            self._pts, self._pserial = pts, ser
+            for name in ("_pts", "_nrm", "_pserial"):
+                old = getattr(self, name)
+                new = np.empty((cap,) + old.shape[1:], dtype=old.dtype)
+                new[: self.n] = old[: self.n]
+                setattr(self, name, new)
 
     def add(self, pts: np.ndarray) -> np.ndarray:
-        """Insert points; returns the (ascending) indices of the accepted ones."""
+        """Insert points; returns the (ascending) indices of the accepted ones. Their normals are set to zero (see
+        :meth:`set_normals`)."""
         m = len(pts)
         if m == 0:
             return np.empty(0, dtype=np.int64)
@@ -219,9 +289,7 @@ class VoxelStore:
         accept_sorted = rank < room[group]
         sizes = np.diff(np.append(starts, m))
         n_acc = np.minimum(sizes, room)
-        # existing voxels
         self.vcount[pos[found]] += n_acc[found]
-        # new voxels (n_acc > 0 always for them unless max_per_voxel == 0)
         new = ~found & (n_acc > 0)
         n_new = int(new.sum())
         serial_of_group = np.zeros(len(uk), dtype=np.int64)
@@ -247,9 +315,13 @@ class VoxelStore:
         k = len(acc)
         self._reserve(k)
         self._pts[self.n: self.n + k] = pts[acc]
+        self._nrm[self.n: self.n + k] = 0.0
         self._pserial[self.n: self.n + k] = acc_serial
         self.n += k
         return acc
+
+    def set_normals(self, start: int, normals: np.ndarray) -> None:
+        self._nrm[start: start + len(normals)] = normals
 
     def crop(self, center: np.ndarray, radius: float) -> int:
         """Drop the voxels whose first point lies ``radius`` or more from ``center``; returns how many."""
@@ -270,20 +342,23 @@ class VoxelStore:
         """Remove the points of dead voxels from the point buffer (changes point indices)."""
         if self.n_dead_points == 0:
             return
-        keep = self.alive[self.serials]
+        keep = self.alive_mask()
         k = int(keep.sum())
         self._pts[:k] = self.points[keep]
+        self._nrm[:k] = self.normals[keep]
         self._pserial[:k] = self.serials[keep]
         self.n = k
         self.n_dead_points = 0
 
 
 class _Tree:
-    """A cKDTree over a snapshot of points, padded with a far sentinel at index n (cKDTree's "missing")."""
+    """A cKDTree over a snapshot of points (with normals), padded with a far sentinel at index n (cKDTree's
+    "missing" index)."""
 
-    def __init__(self, pts: np.ndarray, serials: np.ndarray | None):
+    def __init__(self, pts: np.ndarray, normals: np.ndarray, serials: np.ndarray | None):
         self.n = len(pts)
         self.pts = np.vstack([pts, np.full((1, 3), _FAR)])
+        self.normals = np.vstack([normals, np.zeros((1, 3))])
         self.serials = None if serials is None else np.append(serials, -1)
         self.tree = cKDTree(self.pts[: self.n], leafsize=16, balanced_tree=False, compact_nodes=False)
 
@@ -299,7 +374,7 @@ class RegistrationResult:
     ok: bool
     iterations: int = 0
     fitness: float = 0.0  # fraction of the downsampled frame's points with an inlier correspondence
-    rmse_m: float = 0.0  # RMS distance of the inlier correspondences
+    rmse_m: float = 0.0  # RMS nearest-neighbour distance of the inlier correspondences
     correction_m: float = 0.0  # translation of the correction guess -> estimate
     correction_deg: float = 0.0
     n_points: int = 0  # points after downsampling (the ICP source)
@@ -315,20 +390,26 @@ class RegistrationResult:
 
 
 class Odometry:
-    """Frame-to-local-map point-to-point ICP with KISS-ICP's adaptive threshold and constant-velocity model.
+    """Frame-to-local-map ICP with KISS-ICP's adaptive threshold, robust kernel and constant-velocity model.
 
     Poses are ``T_world_from_base``; the points given to :meth:`register_frame` are in the base frame.
     The first frame gets ``T_world_from_base_init`` (identity by default).
+
+    ``residual="point_to_point"`` is the paper's (and KISS-ICP's) ICP. ``"point_to_plane"`` keeps everything else
+    and weighs each correspondence by ``n n^T + plane_regularization * I`` with the map point's normal ``n``
+    (estimated once, when the point enters the map, from its own frame); map points without a planar
+    neighbourhood keep the point-to-point residual.
     """
 
     def __init__(self, voxel_size_m: float = 0.01, frame_voxel_size_m: float = 0.015, max_points_per_voxel: int = 5,
-                 local_map_radius_m: float = 3.0, initial_threshold_m: float = 2.0, min_motion_m: float = 0.01,
+                 local_map_radius_m: float = 3.0, initial_threshold_m: float = 0.1, min_motion_m: float = 0.001,
                  max_range_m: float = 1.0, max_iterations: int = 500, convergence_eps: float = 1e-4,
                  max_correction_m: float = 0.25, max_correction_deg: float = 15.0, min_points: int = 50,
                  min_fitness: float = 0.1, T_world_from_base_init: np.ndarray | None = None, *,
-                 kernel_factor: float = 1.0 / 3.0, inlier_factor: float = 3.0, integrate_failed: bool = False,
-                 map_frame_voxel_size_m: float | None = None, knn: int = 4, rebuild_fraction: float = 0.2,
-                 workers: int = 1):
+                 residual: str = "point_to_plane", plane_regularization: float = 0.1,
+                 normal_radius_m: float | None = None, kernel_factor: float = 1.0, inlier_factor: float = 3.0,
+                 integrate_failed: bool = False, map_frame_voxel_size_m: float | None = None, knn: int = 5,
+                 rebuild_fraction: float = 0.2, workers: int = 1):
         for name, value in (("voxel_size_m", voxel_size_m), ("frame_voxel_size_m", frame_voxel_size_m),
                             ("local_map_radius_m", local_map_radius_m), ("initial_threshold_m", initial_threshold_m),
                             ("max_range_m", max_range_m), ("convergence_eps", convergence_eps),
@@ -340,6 +421,10 @@ class Odometry:
             raise ConfigError("odometry.max_points_per_voxel and odometry.max_iterations must be at least 1")
         if min_motion_m < 0 or min_points < 0 or not 0 <= min_fitness <= 1:
             raise ConfigError("odometry.min_motion_m and min_points must be >= 0, min_fitness in [0, 1]")
+        if residual not in ("point_to_point", "point_to_plane"):
+            raise ConfigError(f"odometry.residual: expected point_to_point or point_to_plane, got {residual!r}")
+        if not plane_regularization >= 0:
+            raise ConfigError("odometry.plane_regularization must be >= 0")
         self.voxel_size_m = float(voxel_size_m)
         self.frame_voxel_size_m = float(frame_voxel_size_m)
         self.max_points_per_voxel = int(max_points_per_voxel)
@@ -351,16 +436,24 @@ class Odometry:
         self.max_correction_deg = float(max_correction_deg)
         self.min_points = int(min_points)
         self.min_fitness = float(min_fitness)
+        self.residual = residual
+        self.plane_regularization = float(plane_regularization)
+        self.normal_radius_m = 3.0 * self.voxel_size_m if normal_radius_m is None else float(normal_radius_m)
+        self.normal_support_voxel_m = self.voxel_size_m
         self.kernel_factor = float(kernel_factor)
         self.inlier_radius_m = float(inlier_factor) * self.frame_voxel_size_m
         self.integrate_failed = bool(integrate_failed)
-        self.knn = int(knn)
-        # KISS-ICP integrates the frame downsampled at half the map voxel (the ICP source is 1.5 voxels); the reference
-        # integrates the 1.5-voxel source itself. 0 integrates every point.
+        # KISS-ICP integrates the frame downsampled at half the map voxel (its ICP source is 1.5 voxels); the
+        # reference integrates the 1.5-voxel source itself.
         self.map_frame_voxel_size_m = 0.5 * self.voxel_size_m if map_frame_voxel_size_m is None \
             else float(map_frame_voxel_size_m)
+        if not self.map_frame_voxel_size_m > 0:
+            raise ConfigError("map_frame_voxel_size_m must be positive")
+        self.knn = int(knn)
         self.rebuild_fraction = float(rebuild_fraction)
         self.workers = int(workers)
+        self._key_limit_m = 0.5 * _KEY_LIMIT * min(self.voxel_size_m, self.frame_voxel_size_m,
+                                                   self.map_frame_voxel_size_m)
 
         self.threshold = AdaptiveThreshold(initial_threshold_m, min_motion_m, max_range_m)
         self.local_map = VoxelStore(voxel_size_m, max_points_per_voxel)
@@ -371,8 +464,8 @@ class Odometry:
         self.last_pose = orthonormalize(T0)
         self.last_delta = np.eye(4)
         self.poses: list[np.ndarray] = []
-        self.results: list[RegistrationResult] = []
-        self.n_failed = 0
+        self.n_failed = 0  # consecutive failed frames
+        self.n_failed_total = 0
         # search structures
         self._main: _Tree | None = None
         self._main_n = 0  # store points [0, _main_n) are in the main tree
@@ -382,7 +475,9 @@ class Odometry:
         self._static_center: np.ndarray | None = None
         self._static_dirty = False
         self._static_margin = 0.5 * self.local_map_radius_m
-        self.stats = {"main_rebuilds": 0, "static_rebuilds": 0, "full_queries": 0, "requeried_points": 0}
+        self.stats = {"frames": 0, "main_rebuilds": 0, "static_rebuilds": 0, "queries": 0, "queried_points": 0,
+                      "iterations": 0, "t_total": 0.0, "t_prepare": 0.0, "t_trees": 0.0, "t_icp": 0.0,
+                      "t_query": 0.0, "t_integrate": 0.0, "t_normals": 0.0}
 
     # ------------------------------------------------------------------ public API
 
@@ -403,27 +498,46 @@ class Odometry:
         self.last_pose, self.last_delta = orthonormalize(T), orthonormalize(D)
 
     def add_static_points(self, points_world: np.ndarray) -> int:
-        """Add reference-map points (e.g. stable features) that take part in registration.
+        """Add reference-map points (e.g. the stable features of Sec. III-D) that take part in registration.
 
         They live in their own voxel store (same voxel size and per-voxel cap), so they never take the place of the
-        current session's points, are never integrated into the session map and are only used within
+        current session's points (the reference code inserts them into the session's voxels, where they block
+        current points), are never integrated into the session map, and are used only within
         ``local_map_radius_m`` of the current position. Returns the number of points kept.
         """
-        pts = self._finite(np.asarray(points_world, dtype=np.float64).reshape(-1, 3), self.voxel_size_m)
+        pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+        pts = pts[self._valid_idx(pts)]
+        start = self.static_map.n
         acc = self.static_map.add(pts)
+        if self.residual == "point_to_plane" and len(acc):
+            allpts = self.static_map.points
+            self.static_map.set_normals(start, estimate_normals(allpts, allpts[start:], self.normal_radius_m,
+                                                                workers=self.workers))
         self._static_dirty = True
         return len(acc)
 
     def map_points(self) -> np.ndarray:
         """The current session's local-map points (world frame)."""
-        return self.local_map.alive_points().copy()
+        return self.local_map.points[self.local_map.alive_mask()].copy()
 
     @property
     def sigma_m(self) -> float:
         return self.threshold.sigma
 
     def register_frame(self, points_base: np.ndarray, T_guess: np.ndarray | None = None) -> RegistrationResult:
-        """Estimate the pose of a frame (points in the base frame), integrate it and return the result."""
+        """Estimate the pose of a frame (points in the base frame), integrate it and return the result.
+
+        ``T_guess`` replaces the constant-velocity guess (e.g. wheel odometry or a feature-based estimate).
+        """
+        t0 = time.perf_counter()
+        try:
+            return self._register(points_base, T_guess)
+        finally:
+            self.stats["frames"] += 1
+            self.stats["t_total"] += time.perf_counter() - t0
+
+    def _register(self, points_base: np.ndarray, T_guess: np.ndarray | None) -> RegistrationResult:
+        t0 = time.perf_counter()
         pts_in = np.asarray(points_base, dtype=np.float64).reshape(-1, 3)
         if T_guess is None:
             guess = self.predict_next_pose()
@@ -433,28 +547,31 @@ class Odometry:
                 raise ConfigError("register_frame: T_guess must be a finite 4x4 matrix")
             guess = orthonormalize(guess)
         sigma = self.threshold.sigma
-        finite_idx = self._finite_idx(pts_in, min(self.frame_voxel_size_m, self.map_frame_voxel_size_m))
-        if self.map_frame_voxel_size_m > 0:
-            map_idx = finite_idx[voxel_downsample_indices(pts_in[finite_idx], self.map_frame_voxel_size_m)]
-        else:
-            map_idx = finite_idx
+        valid_idx = self._valid_idx(pts_in)
+        map_idx = valid_idx[voxel_downsample_indices(pts_in[valid_idx], self.map_frame_voxel_size_m)]
         src_idx = map_idx[voxel_downsample_indices(pts_in[map_idx], self.frame_voxel_size_m)]
         source = pts_in[src_idx]
-        frame = pts_in[map_idx]
+        frame = (pts_in[map_idx], map_idx)
         n = len(source)
         res = RegistrationResult(guess.copy(), ok=True, n_points=n, sigma_m=sigma, T_guess=guess.copy(),
                                  source_idx=src_idx)
+        t1 = time.perf_counter()
+        self.stats["t_prepare"] += t1 - t0
         if n < max(self.min_points, 1):
             return self._fail(res, f"too few points ({n} after downsampling, need {self.min_points})")
         self._prepare_trees()
         trees = [t for t in (self._main, self._recent, self._static) if t is not None and t.n > 0]
+        t2 = time.perf_counter()
+        self.stats["t_trees"] += t2 - t1
         if not trees:  # first frame: nothing to register against
             res.message = "empty map: pose set to the guess"
-            return self._accept(res, frame, map_idx, guess, guess)
+            return self._accept(res, frame, guess, guess)
         try:
             T, it, dist, n_corr = self._icp(source, guess, trees, 3.0 * sigma, self.kernel_factor * sigma)
         except np.linalg.LinAlgError:
-            return self._fail(res, "degenerate ICP system (correspondences do not constrain the pose)", (frame, map_idx))
+            return self._fail(res, "degenerate ICP system (correspondences do not constrain the pose)", frame)
+        finally:
+            self.stats["t_icp"] += time.perf_counter() - t2
         res.iterations = it
         res.n_correspondences = n_corr
         inlier_r = min(3.0 * sigma, self.inlier_radius_m)
@@ -466,60 +583,67 @@ class Odometry:
         res.correction_m = float(np.linalg.norm(dev[:3, 3]))
         res.correction_deg = float(np.degrees(rotation_angle(dev[:3, :3])))
         res.T_world_from_base = T
-        if not np.isfinite(T).all():
-            return self._fail(res, "ICP produced a non-finite pose", (frame, map_idx))
-        if n_inl < max(self.min_points, self.min_fitness * n):
+        need = max(self.min_points, int(np.ceil(self.min_fitness * n)))
+        if n_inl < need:
             return self._fail(res, f"too few inlier correspondences ({n_inl} of {n} points within "
-                                   f"{inlier_r:.3f} m; need {max(self.min_points, int(np.ceil(self.min_fitness * n)))})", (frame, map_idx))
+                                   f"{inlier_r:.3f} m of the map; need {need})", frame)
         if res.correction_m > self.max_correction_m or res.correction_deg > self.max_correction_deg:
             return self._fail(res, f"ICP correction of the guess too large ({res.correction_m:.3f} m, "
                                    f"{res.correction_deg:.2f} deg; limits {self.max_correction_m} m, "
-                                   f"{self.max_correction_deg} deg)", (frame, map_idx))
-        return self._accept(res, frame, map_idx, guess, T)
+                                   f"{self.max_correction_deg} deg)", frame)
+        return self._accept(res, frame, guess, T)
 
     # ------------------------------------------------------------------ frame bookkeeping
 
-    def _accept(self, res: RegistrationResult, frame, frame_idx, guess, T) -> RegistrationResult:
+    def _accept(self, res: RegistrationResult, frame, guess, T) -> RegistrationResult:
         self.threshold.update(_inv(guess) @ T)
-        self._integrate(res, frame, frame_idx, T)
+        self._integrate(res, frame, T)
         self.n_failed = 0
         return res
 
     def _fail(self, res: RegistrationResult, why: str, frame: tuple | None = None) -> RegistrationResult:
         res.ok = False
         res.message = why
-        log.warning("odometry frame %d: %s; keeping the constant-velocity guess", len(self.poses), why)
+        log.warning("odometry frame %d: %s; keeping the guess", len(self.poses), why)
         res.T_world_from_base = res.T_guess.copy()
         self.n_failed += 1
+        self.n_failed_total += 1
         if self.integrate_failed and frame is not None:
-            self._integrate(res, frame[0], frame[1], res.T_guess)
+            self._integrate(res, frame, res.T_guess)
         else:
-            self.last_delta = orthonormalize(_inv(self.last_pose) @ res.T_guess)
-            self.last_pose = res.T_guess.copy()
-            self.poses.append(self.last_pose.copy())
-            self.results.append(res)
+            self._set_pose(res.T_guess)
         return res
 
-    def _integrate(self, res: RegistrationResult, frame, frame_idx, T) -> None:
-        if len(frame):
-            world = frame @ T[:3, :3].T + T[:3, 3]
-            acc = self.local_map.add(world)
-            res.accepted_idx = frame_idx[acc]
-        self.local_map.crop(T[:3, 3], self.local_map_radius_m)
+    def _set_pose(self, T: np.ndarray) -> None:
         self.last_delta = orthonormalize(_inv(self.last_pose) @ T)
         self.last_pose = T.copy()
         self.poses.append(T.copy())
-        self.results.append(res)
+
+    def _integrate(self, res: RegistrationResult, frame, T) -> None:
+        t0 = time.perf_counter()
+        pts, idx = frame
+        if len(pts):
+            lm = self.local_map
+            start = lm.n
+            world = pts @ T[:3, :3].T + T[:3, 3]
+            ok = np.flatnonzero((np.abs(world) < self._key_limit_m).all(axis=1))
+            acc = ok[lm.add(world[ok])]
+            res.accepted_idx = idx[acc]
+            if self.residual == "point_to_plane" and len(acc):
+                t1 = time.perf_counter()
+                support = world[ok][voxel_downsample_indices(world[ok], self.normal_support_voxel_m)]
+                lm.set_normals(start, estimate_normals(support, world[acc], self.normal_radius_m,
+                                                       workers=self.workers))
+                self.stats["t_normals"] += time.perf_counter() - t1
+        self.local_map.crop(T[:3, 3], self.local_map_radius_m)
+        self._set_pose(T)
+        self.stats["t_integrate"] += time.perf_counter() - t0
 
     # ------------------------------------------------------------------ search structures
 
-    def _finite_idx(self, pts: np.ndarray, voxel: float) -> np.ndarray:
-        lim = _KEY_LIMIT * voxel
-        ok = np.isfinite(pts).all(axis=1) & (np.abs(pts) < lim).all(axis=1)
+    def _valid_idx(self, pts: np.ndarray) -> np.ndarray:
+        ok = np.isfinite(pts).all(axis=1) & (np.abs(pts) < self._key_limit_m).all(axis=1)
         return np.flatnonzero(ok)
-
-    def _finite(self, pts: np.ndarray, voxel: float) -> np.ndarray:
-        return pts[self._finite_idx(pts, voxel)]
 
     def _prepare_trees(self) -> None:
         lm = self.local_map
@@ -527,131 +651,285 @@ class Odometry:
         if self._main is None or n_recent > self.rebuild_fraction * max(self._main.n, 1) \
                 or lm.n_dead_points > self.rebuild_fraction * max(lm.n, 1):
             lm.compact()
-            self._main = _Tree(lm.points, lm.serials) if lm.n else None
+            self._main = _Tree(lm.points, lm.normals, lm.serials) if lm.n else None
             self._main_n = lm.n
             self._recent, self._recent_n = None, lm.n
             self.stats["main_rebuilds"] += 1
         elif lm.n != self._recent_n:
-            self._recent = _Tree(lm.points[self._main_n:], lm.serials[self._main_n:]) if n_recent else None
+            m0 = self._main_n
+            self._recent = _Tree(lm.points[m0:], lm.normals[m0:], lm.serials[m0:]) if n_recent else None
             self._recent_n = lm.n
         if self.static_map.n:
             center = self.last_pose[:3, 3]
             if self._static_dirty or self._static is None or \
                     np.linalg.norm(center - self._static_center) > self._static_margin:
-                pts = self.static_map.points
-                d = pts - center
+                sm = self.static_map
+                d = sm.points - center
                 r = self.local_map_radius_m + self._static_margin
                 sel = np.einsum("ij,ij->i", d, d) < r * r
-                self._static = _Tree(pts[sel], None)
+                self._static = _Tree(sm.points[sel], sm.normals[sel], None) if sel.any() else None
                 self._static_center = center.copy()
                 self._static_dirty = False
                 self.stats["static_rebuilds"] += 1
 
     def _candidates(self, trees: list[_Tree], Q: np.ndarray, ub: float):
-        """k nearest candidates of each query point from every tree, their liveness and the bound D."""
-        self.stats["full_queries"] += 1
-        self.stats["requeried_points"] += len(Q)
+        """The k nearest map points of each query point from every tree (points, normals) and the bound D: every map
+        point not among the candidates is at least D away from its query point. Candidates that are not part of the
+        local map (dropped voxels, static points beyond the radius, cKDTree's "missing") are moved far away."""
+        t0 = time.perf_counter()
         center = self.last_pose[:3, 3]
         r2 = self.local_map_radius_m ** 2
-        cands, alives = [], []
-        D = np.full(len(Q), np.inf)
+        cands, norms = [], []
+        D = np.full(len(Q), ub)
         for tr in trees:
             k = min(self.knn, tr.n)
             d, i = tr.tree.query(Q, k=k, distance_upper_bound=ub, workers=self.workers)
             if k == 1:
                 d, i = d[:, None], i[:, None]
             if k == self.knn:
-                D = np.minimum(D, np.minimum(d[:, -1], ub))
-            else:  # the whole tree fits in k: nothing else but points beyond ub
-                D = np.minimum(D, ub)
+                np.minimum(D, d[:, -1], out=D)
             c = tr.pts[i]
-            if tr.serials is None:  # static points: within the radius of the current position
+            if tr.serials is None:  # static points: those within the radius of the current position
                 e = c - center
-                alive = np.einsum("ijk,ijk->ij", e, e) < r2
-            else:
-                s = tr.serials[i]
-                alive = (s >= 0) & self.local_map.alive[np.maximum(s, 0)]
+                dead = np.einsum("ijk,ijk->ij", e, e) >= r2
+            else:  # session points: those of voxels still in the local map
+                dead = ~self.local_map.alive[tr.serials[i]]
+            c[dead] = _FAR
             cands.append(c)
-            alives.append(alive)
+            norms.append(tr.normals[i])
+        self.stats["queries"] += 1
+        self.stats["queried_points"] += len(Q)
+        self.stats["t_query"] += time.perf_counter() - t0
         if len(trees) == 1:
-            return cands[0], alives[0], D
-        return np.concatenate(cands, axis=1), np.concatenate(alives, axis=1), D
+            return cands[0], norms[0], D
+        return np.concatenate(cands, axis=1), np.concatenate(norms, axis=1), D
+
+    _check_nn = False
+    proper_kernel = True
+
+    def _assert_exact(self, trees: list[_Tree], P: np.ndarray, best: np.ndarray, tau: float) -> None:
+        center = self.last_pose[:3, 3]
+        pts = []
+        for tr in trees:
+            x = tr.pts[: tr.n]
+            if tr.serials is None:
+                keep = np.einsum("ij,ij->i", x - center, x - center) < self.local_map_radius_m ** 2
+            else:
+                keep = self.local_map.alive[tr.serials[: tr.n]]
+            pts.append(x[keep])
+        d, _ = cKDTree(np.vstack(pts)).query(P, k=1)
+        inside = (d < tau) | (best < tau)
+        if not np.allclose(d[inside], best[inside], rtol=0, atol=1e-9):
+            raise AssertionError("cached nearest neighbours differ from a brute-force search")
+
+    @staticmethod
+    def _nearest_and_gap(cand: np.ndarray, q: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Index of the nearest candidate of each query point and half the gap between the nearest and the next
+        nearest map point (the second candidate or the bound D)."""
+        diff = cand - q[:, None, :]
+        d2 = np.einsum("ijk,ijk->ij", diff, diff)
+        j = np.argmin(d2, axis=1)
+        if d2.shape[1] > 1:
+            two = np.sqrt(np.partition(d2, 1, axis=1)[:, :2])
+            second = np.minimum(two[:, 1], D)
+        else:
+            two = np.sqrt(d2)
+            second = D
+        with np.errstate(invalid="ignore"):
+            gap = 0.5 * (second - two[:, 0])
+        gap[~np.isfinite(gap)] = -1.0
+        return j, gap
 
     def _icp(self, source: np.ndarray, guess: np.ndarray, trees: list[_Tree], tau: float, kernel: float):
-        """Gauss-Newton point-to-point ICP with cached exact nearest neighbours. Returns T, iterations, distance to
-        the nearest map point of each source point at the last iteration (inf beyond tau) and #correspondences."""
+        """Gauss-Newton ICP with cached exact nearest neighbours. Returns T, iterations, the distance to the nearest
+        map point of each source point at the last iteration (inf beyond tau) and the number of correspondences."""
         T = guess.copy()
-        c = guess[:3, 3].copy()  # linearisation centre
-        ub = 2.0 * tau if np.isfinite(tau) else np.inf
-        P = source @ T[:3, :3].T + T[:3, 3]
-        cand, alive, D = self._candidates(trees, P, ub)
-        q0 = P.copy()
-        n = len(P)
+        c = guess[:3, 3].copy()  # linearisation centre: the guess position
+        ub = 2.0 * tau
+        n = len(source)
         ar = np.arange(n)
+        R, t = T[:3, :3].copy(), T[:3, 3] - c
+        Pc = source @ np.ascontiguousarray(R.T) + t  # source in world, relative to c
+        cand, candn, D = self._candidates(trees, Pc + c, ub)
+        cand -= c
+        q0 = Pc.copy()
+        j1, gap = self._nearest_and_gap(cand, q0, D)
         k2 = kernel * kernel
-        it = 0
-        dist = np.full(n, np.inf)
+        lam = self.plane_regularization
+        planes = self.residual == "point_to_plane"
+        eye3 = np.eye(3)
         n_corr = 0
+        it = 0
         for it in range(1, self.max_iterations + 1):
-            diff = cand - P[:, None, :]
-            d2 = np.einsum("ijk,ijk->ij", diff, diff)
-            d2[~alive] = np.inf
-            j = np.argmin(d2, axis=1)
-            best = np.sqrt(d2[ar, j])
-            mv = P - q0
-            L = D - np.sqrt(np.einsum("ij,ij->i", mv, mv))
-            need = np.flatnonzero((best > L) & (L < tau))
-            if len(need):
-                c2, a2, D2 = self._candidates(trees, P[need], ub)
-                cand[need], alive[need], D[need], q0[need] = c2, a2, D2, P[need]
-                diff = c2 - P[need, None, :]
-                d2n = np.einsum("ijk,ijk->ij", diff, diff)
-                d2n[~a2] = np.inf
-                jn = np.argmin(d2n, axis=1)
-                j[need] = jn
-                best[need] = np.sqrt(d2n[np.arange(len(need)), jn])
-            dist = np.where(best < tau, best, np.inf)
+            if it > 1:
+                Pc = source @ np.ascontiguousarray(R.T) + t
+            # exact nearest neighbours: the cached nearest candidate stays the nearest map point while the point has
+            # moved less than half the gap to the second candidate; otherwise look among the cached candidates,
+            # and query the trees again when even the cached set can no longer be trusted.
+            mv = Pc - q0
+            delta = np.sqrt(np.einsum("ij,ij->i", mv, mv))
+            j = j1.copy()
+            slow = np.flatnonzero(~(delta <= gap))
+            if len(slow):
+                diff = cand[slow] - Pc[slow, None, :]
+                d2 = np.einsum("ijk,ijk->ij", diff, diff)
+                js = np.argmin(d2, axis=1)
+                bs = np.sqrt(d2[np.arange(len(slow)), js])
+                L = D[slow] - delta[slow]
+                j[slow] = js
+                need = slow[(bs > L) & (L < tau)]
+                if len(need):
+                    c2, n2, D2 = self._candidates(trees, Pc[need] + c, ub)
+                    c2 -= c
+                    cand[need], candn[need], D[need], q0[need] = c2, n2, D2, Pc[need]
+                    jn, gn = self._nearest_and_gap(c2, Pc[need], D2)
+                    j1[need], gap[need], j[need] = jn, gn, jn
+            qn = cand[ar, j]
+            r_all = Pc - qn
+            best = np.sqrt(np.einsum("ij,ij->i", r_all, r_all))
+            if self._check_nn:  # testing aid: compare with a brute-force search over the live map
+                self._assert_exact(trees, Pc + c, best, tau)
             corr = np.flatnonzero(best < tau)
             n_corr = len(corr)
             if n_corr < 6:
                 raise np.linalg.LinAlgError("too few correspondences")
-            p = P[corr] - c
-            r = p - (cand[corr, j[corr]] - c)
-            r2 = np.einsum("ij,ij->i", r, r)
-            w = k2 / (kernel + r2) ** 2
-            wp = w[:, None] * p
+            p = Pc[corr]
+            r = r_all[corr]
+            r2 = best[corr] ** 2
+            if planes:
+                nq = candn[corr, j[corr]]
+                rn = np.einsum("ij,ij->i", nq, r)
+                has = np.einsum("ij,ij->i", nq, nq) > 0.5
+                e2 = np.where(has, rn * rn + lam * r2, r2)
+                w = (k2 / (k2 + e2)) ** 2 if self.proper_kernel else k2 / (kernel + e2) ** 2
+                wpt = np.where(has, lam * w, w)
+            else:
+                w = wpt = (k2 / (k2 + r2)) ** 2 if self.proper_kernel else k2 / (kernel + r2) ** 2
+            # point-to-point part, J = [I, -[p]x]: from 16 weighted moments (a fixed-order column sum)
+            wp = wpt[:, None] * p
             cols = np.empty((n_corr, 16))
-            cols[:, 0] = w
+            cols[:, 0] = wpt
             cols[:, 1:4] = wp
-            cols[:, 4] = wp[:, 0] * p[:, 0]
-            cols[:, 5] = wp[:, 0] * p[:, 1]
-            cols[:, 6] = wp[:, 0] * p[:, 2]
-            cols[:, 7] = wp[:, 1] * p[:, 1]
-            cols[:, 8] = wp[:, 1] * p[:, 2]
+            cols[:, 4:7] = wp[:, 0:1] * p
+            cols[:, 7:9] = wp[:, 1:2] * p[:, 1:]
             cols[:, 9] = wp[:, 2] * p[:, 2]
-            cols[:, 10:13] = w[:, None] * r
+            cols[:, 10:13] = wpt[:, None] * r
             cols[:, 13:16] = np.cross(wp, r)
             s = cols.sum(axis=0)
-            W, sp = s[0], s[1:4]
             S2 = np.array([[s[4], s[5], s[6]], [s[5], s[7], s[8]], [s[6], s[8], s[9]]])
-            A = np.zeros((6, 6))
-            A[:3, :3] = W * np.eye(3)
-            A[:3, 3:] = -_skew(sp)
-            A[3:, :3] = _skew(sp)
-            A[3:, 3:] = np.trace(S2) * np.eye(3) - S2
+            sk = _skew(s[1:4])
+            A = np.empty((6, 6))
+            A[:3, :3] = s[0] * eye3
+            A[:3, 3:] = -sk
+            A[3:, :3] = sk
+            A[3:, 3:] = np.trace(S2) * eye3 - S2
             b = s[10:16]
+            if planes:  # point-to-plane part, J = [n, p x n], residual n . r
+                Jn = np.empty((n_corr, 6))
+                Jn[:, :3] = nq
+                Jn[:, 3:] = np.cross(p, nq)
+                wn = w * has
+                A += np.einsum("ij,ik->jk", Jn * wn[:, None], Jn)
+                b = b + np.einsum("ij,i->j", Jn, wn * rn)
             dx = np.linalg.solve(A, -b)
             if not np.isfinite(dx).all():
                 raise np.linalg.LinAlgError("non-finite ICP step")
-            R = so3_exp(dx[3:])
-            step = np.eye(4)
-            step[:3, :3] = R
-            step[:3, 3] = c + dx[:3] - R @ c
-            T = orthonormalize(step @ T)
-            P = source @ T[:3, :3].T + T[:3, 3]
+            dR = so3_exp(dx[3:])
+            R = dR @ R
+            t = dR @ t + dx[:3]
+            if it % 10 == 0:
+                R = orthonormalize(np.vstack([np.hstack([R, t[:, None]]), [0, 0, 0, 1]]))[:3, :3]
             if float(np.sqrt(dx @ dx)) < self.convergence_eps:
                 break
-        return T, it, dist, n_corr
+        self.stats["iterations"] += it
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = t + c
+        return orthonormalize(T), it, np.where(best < tau, best, np.inf), n_corr
+
+
+# --------------------------------------------------------------------------------------------- feature guess
+
+
+class FeatureMotion:
+    """Relative motion of consecutive RGB-D frames from ORB features and PnP-RANSAC (``initial_guess: features``):
+    an initial guess for the ICP where the constant-velocity model breaks down (hand-held cameras, large or
+    irregular motion between frames).
+
+    The previous frame's keypoints are back-projected with its depth; the current frame's matched keypoints
+    (Lowe ratio test) give 2D-3D correspondences, solved by ``cv2.solvePnPRansac`` (EPnP) and refined with
+    Levenberg-Marquardt on the inliers. PnP needs depth in one frame only and measures the error in pixels, so far,
+    noisy depth (5-8 m on a Kinect) still constrains the rotation. :meth:`estimate` is called once per frame, in
+    order, with the RGB image and depth (metres) and returns ``T_prevbase_from_base`` (this frame's pose in the
+    previous frame's base frame) or None (first frame, too few inliers). Deterministic: ORB, brute-force matching
+    and OpenCV's RANSAC (fixed internal seed) are.
+    """
+
+    def __init__(self, K: np.ndarray, T_base_from_cam: np.ndarray, depth_min_m: float, depth_max_m: float,
+                 n_features: int = 2000, ratio: float = 0.8, min_inliers: int = 20, reprojection_px: float = 3.0,
+                 ransac_iterations: int = 1000):
+        self.K = np.asarray(K, dtype=np.float64)
+        self.T_base_from_cam = np.asarray(T_base_from_cam, dtype=np.float64)
+        self.depth_min_m, self.depth_max_m = float(depth_min_m), float(depth_max_m)
+        self.n_features = int(n_features)
+        self.ratio = float(ratio)
+        self.min_inliers = int(min_inliers)
+        self.reprojection_px = float(reprojection_px)
+        self.ransac_iterations = int(ransac_iterations)
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.last_inliers = 0
+        self.last_matches = 0
+
+    def estimate(self, rgb: np.ndarray, depth_m: np.ndarray) -> np.ndarray | None:
+        import cv2
+
+        from .geometry import backproject
+
+        gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
+        kps, desc = cv2.ORB_create(nfeatures=self.n_features).detectAndCompute(gray, None)
+        if desc is None or len(kps) < 6:
+            self._prev = None
+            return None
+        uv = np.array([kp.pt for kp in kps], dtype=np.float64)
+        u = np.clip(np.round(uv[:, 0]).astype(int), 0, depth_m.shape[1] - 1)
+        v = np.clip(np.round(uv[:, 1]).astype(int), 0, depth_m.shape[0] - 1)
+        z = depth_m[v, u].astype(np.float64)
+        has_depth = np.isfinite(z) & (z > self.depth_min_m) & (z < self.depth_max_m)
+        xyz = np.full((len(kps), 3), np.nan)
+        xyz[has_depth] = backproject(uv[has_depth, 0], uv[has_depth, 1], z[has_depth], self.K)
+        prev, self._prev = self._prev, (uv, desc, xyz)
+        self.last_inliers = self.last_matches = 0
+        if prev is None:
+            return None
+        p_uv, p_desc, p_xyz = prev
+        pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(desc, p_desc, k=2)
+        good = [(m.queryIdx, m.trainIdx) for m, *rest in (p for p in pairs if len(p) >= 1)
+                if not rest or m.distance < self.ratio * rest[0].distance]
+        if not good:
+            return None
+        qi, ti = np.array(good).T
+        keep = np.isfinite(p_xyz[ti, 0])
+        qi, ti = qi[keep], ti[keep]
+        order = np.lexsort((ti, qi))
+        qi, ti = qi[order], ti[order]
+        self.last_matches = len(qi)
+        if len(qi) < max(self.min_inliers, 6):
+            return None
+        obj = np.ascontiguousarray(p_xyz[ti])
+        img = np.ascontiguousarray(uv[qi])
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, self.K, None, iterationsCount=self.ransac_iterations,
+                                                 reprojectionError=self.reprojection_px, confidence=0.999,
+                                                 flags=cv2.SOLVEPNP_EPNP)
+        if not ok or inl is None or len(inl) < self.min_inliers:
+            return None
+        inl = inl.ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.K, None, rvec, tvec)
+        self.last_inliers = len(inl)
+        T_cur_from_prev = np.eye(4)
+        T_cur_from_prev[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T_cur_from_prev[:3, 3] = tvec.ravel()
+        Tbc = self.T_base_from_cam
+        return orthonormalize(Tbc @ _inv(T_cur_from_prev) @ _inv(Tbc))
 
 
 # --------------------------------------------------------------------------------------------- factory
@@ -678,4 +956,14 @@ def make_odometry(cfg: "Config", T_init: np.ndarray | None = None) -> Odometry:
         min_points=o.min_points,
         min_fitness=o.min_fitness,
         T_world_from_base_init=T_init,
+        residual=o.residual,
     )
+
+
+def make_feature_motion(cfg: "Config", camera) -> FeatureMotion | None:
+    """The feature-based initial guess of ``cfg.odometry.initial_guess == "features"`` (else None) for a
+    :class:`fruittrack.io.Camera`. Use: ``delta = fm.estimate(rgb, depth)``; ``guess = odo.last_pose @ delta`` if
+    delta is not None else ``odo.predict_next_pose()``; ``odo.register_frame(points, T_guess=guess)``."""
+    if cfg.odometry.initial_guess != "features":
+        return None
+    return FeatureMotion(camera.K, camera.T_base_from_cam, cfg.dataset.depth_min_m, cfg.dataset.depth_max_m)

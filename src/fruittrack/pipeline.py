@@ -98,6 +98,36 @@ def corrupt_depth(depth_m: np.ndarray, sigma_m: float, invalid_fraction: float, 
     return out
 
 
+def prefetched(load: Callable[[int], tuple], n: int, ahead: int, timer: StageTimer | None = None):
+    """Yield ``load(0) .. load(n-1)`` in order; with ``ahead > 0`` a worker thread computes the next ``ahead``
+    items while the caller works on the current one (image decoding, numpy and onnxruntime release the GIL)."""
+    if ahead <= 0:
+        for i in range(n):
+            yield load(i)
+        return
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fruittrack-prefetch")
+    pending: deque = deque()
+    try:
+        for i in range(min(ahead, n)):
+            pending.append(pool.submit(load, i))
+        for i in range(n):
+            fut = pending.popleft()
+            if i + ahead < n:
+                pending.append(pool.submit(load, i + ahead))
+            t0 = time.perf_counter()
+            item = fut.result()
+            if timer is not None:
+                timer.total_s["wait"] += time.perf_counter() - t0
+            yield item
+    finally:
+        for fut in pending:
+            fut.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _make_odometry(cfg: Config, T_init: np.ndarray):
     from .odometry import make_odometry
 
@@ -133,13 +163,16 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
     masks_out.mkdir(parents=True, exist_ok=True)
     n = len(seq)
     t_start = time.perf_counter()
-    for i in range(n):
+
+    def load(i: int):
         with timer("read"):
             frame = seq.frame(i)
             if d.noise_sigma_m > 0 or d.noise_invalid_fraction > 0:
                 frame.depth_m = corrupt_depth(frame.depth_m, d.noise_sigma_m, d.noise_invalid_fraction, cfg.seed, i)
         with timer("segmentation"):
-            det = segmenter(frame)
+            return frame, segmenter(frame)
+
+    for i, (frame, det) in enumerate(prefetched(load, n, d.prefetch_frames, timer)):
         with timer("points"):
             pts_base, vs, us = depth_to_points(frame.depth_m, cam.K, cam.T_base_from_cam, d.image_stride,
                                                d.depth_min_m, d.depth_max_m)

@@ -9,8 +9,11 @@ What it emulates (seed 000 Table III: the authors' YOLO detects sweet peppers wi
 * imprecise boxes: the box is the mask's box plus Gaussian jitter of ``box_jitter_px`` per coordinate;
 * scores: true detections score in (0.5, 1), skewed high; false positives in (0.5, 0.8);
 * false positives: Poisson(``false_positives_per_frame``) elliptical blobs of 8-30 px radius per frame, placed on
-  non-fruit pixels, preferably green ones (leaves, as a sweet-pepper detector confuses green fruit with leaves);
-  with the defaults (0.15 per frame) and the simulator's ~3 detectable fruits per frame this gives precision ~0.9.
+  non-fruit pixels, preferably green ones (leaves, as a sweet-pepper detector confuses green fruit with leaves).
+
+Precision therefore depends on how many fruits a frame shows: precision = recall * N / (recall * N + rate) for N
+detectable fruits per frame. The simulator's default row shows N ~ 15 (front and back row, >= 30 px), so the
+EmulatorConfig default rate 0.15 gives precision ~0.97; a rate of ~0.8 per frame gives the paper's ~0.9.
 
 Deterministic: the random draws of a frame depend only on (seed, frame stem), through ``zlib.crc32`` of the stem.
 """

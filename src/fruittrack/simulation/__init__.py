@@ -251,7 +251,10 @@ class _SessionWriter:
             fid = int(fid)
             self.visible_frames[fid] = self.visible_frames.get(fid, 0) + 1
             self.max_pixels[fid] = max(self.max_pixels.get(fid, 0), int(counts[fid]))
-        # Ground-truth map: exact surface points inside the depth gate, every 2nd pixel.
+        # Ground-truth map: exact surface points inside the depth gate, every 2nd pixel of every 2nd frame (the
+        # robot moves 1.3 cm per frame, so every surface is still seen many times).
+        if i % 2:
+            return
         d = r.depth_m[::2, ::2]
         sel = (d >= self.gate[0]) & (d <= self.gate[1])
         if sel.any():

@@ -64,7 +64,8 @@ class Renderer:
             base += len(part.vertices)
             tri_normals.append(_triangle_vertex_normals(part.vertices, part.triangles, part.smooth))
             inst.append(np.full(nt, part.instance_id, np.uint16))
-            albedo.append(np.tile(np.asarray(part.albedo, np.float32), (nt, 1)))
+            a = np.asarray(part.albedo, np.float32)
+            albedo.append(a if a.ndim == 2 else np.tile(a, (nt, 1)))
             spec.append(np.full(nt, part.specular, np.float32))
             smooth.append(np.full(nt, part.smooth, bool))
         # One extra row at the end for rays that hit nothing.

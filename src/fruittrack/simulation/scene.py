@@ -258,7 +258,8 @@ def evolve(row: Row, state: SceneState, rng: np.random.Generator, next_id: int) 
 
 
 def _displace(row: Row, f: Fruit, magnitude: float, rng: np.random.Generator) -> np.ndarray:
-    """Move by exactly ``magnitude`` in a random direction that keeps the fruit plausible (on its row, above the pot)."""
+    """Move by exactly ``magnitude`` in a random direction that keeps the fruit plausible (on its row, above the
+    pot); the magnitude distribution is therefore exactly the configured one."""
     cfg = row.cfg
     y_row = row.row_y[f.row]
     last = f.center
@@ -282,7 +283,7 @@ class MeshPart:
 
     vertices: np.ndarray  # (V,3) float64, scene frame
     triangles: np.ndarray  # (T,3) int
-    albedo: np.ndarray  # (3,) sRGB 0..1
+    albedo: np.ndarray  # (3,) or per triangle (T,3), sRGB 0..1
     instance_id: int = 0  # fruit id, 0 = background
     smooth: bool = False
     specular: float = 0.0
@@ -438,9 +439,12 @@ def static_parts(row: Row) -> list[MeshPart]:
 
 def dynamic_parts(state: SceneState) -> list[MeshPart]:
     parts = []
-    for leaf in state.leaves:
+    for k, leaf in enumerate(state.leaves):
         v, t = _leaf_mesh(leaf)
-        parts.append(MeshPart(v, t, np.array([0.16, 0.38, 0.10]) * leaf.shade, smooth=False, kind="leaf"))
+        # Per-triangle shade variation: a little texture (veins, blotches) on the flat-shaded blades.
+        rng = np.random.default_rng([int(leaf.shade * 1e6), k])
+        tex = rng.uniform(0.85, 1.12, size=(len(t), 1)) * np.array([0.16, 0.38, 0.10]) * leaf.shade
+        parts.append(MeshPart(v, t, tex, smooth=False, kind="leaf"))
     for f in state.fruits:
         v, t = fruit_mesh(f)
         parts.append(MeshPart(v, t, f.albedo, instance_id=f.id, smooth=True, specular=0.5, kind="fruit"))

@@ -1,0 +1,320 @@
+"""Frame-to-local-map ICP odometry (Sec. III-A): synthetic accuracy, robustness, determinism, and the real TUM and
+slambook sequences (skipped when /work/shared/data is absent)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fruittrack.config import Config
+from fruittrack.geometry import depth_to_points, invert, make_T, transform
+from fruittrack.odometry import (FeatureMotion, Odometry, VoxelStore, make_feature_motion, make_odometry,
+                                 rotation_angle, voxel_downsample_indices)
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+TUM = DATA / "tum_fr1_xyz"
+SLAMBOOK = DATA / "slambook_rgbd"
+
+# ------------------------------------------------------------------------------------------ synthetic glasshouse
+
+K = np.array([[615.0, 0.0, 320.0], [0.0, 615.0, 240.0], [0.0, 0.0, 1.0]])
+# base: x along the row, y towards the plants, z up; the camera 1 m high looks along base +y
+T_BASE_FROM_CAM = make_T(np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]), [0.0, 0.0, 1.0])
+SPEED_PER_FRAME = 0.2 / 15.0  # 0.2 m/s at 15 fps, the simulator's defaults
+
+
+def _scene(seed: int = 0, length: float = 3.0):
+    """A ray-casting scene of a plant row: pots, stems, 40 tilted leaves (thin boxes) and 4 fruits per plant."""
+    import open3d as o3d
+
+    rng = np.random.default_rng(seed)
+    T = o3d.geometry.TriangleMesh
+    meshes = []
+    floor = T.create_box(length + 2, 3, 0.01)
+    floor.translate([-1, -0.5, -0.01])
+    meshes.append(floor)
+    for x in np.arange(0.0, length, 0.5):
+        pot = T.create_box(0.25, 0.25, 0.25)
+        pot.translate([x - 0.125 + rng.uniform(-0.05, 0.05), 0.6, 0])
+        stem = T.create_cylinder(0.01, 1.8)
+        stem.translate([x, 0.72, 1.15])
+        meshes += [pot, stem]
+        for _ in range(40):
+            leaf = T.create_box(rng.uniform(0.08, 0.2), rng.uniform(0.05, 0.12), 0.004)
+            leaf.translate(-leaf.get_center())
+            leaf.rotate(o3d.geometry.get_rotation_matrix_from_xyz(rng.uniform(-1.2, 1.2, 3)), center=[0, 0, 0])
+            leaf.translate([x + rng.uniform(-0.2, 0.2), 0.72 + rng.uniform(-0.15, 0.1), rng.uniform(0.4, 1.9)])
+            meshes.append(leaf)
+        for _ in range(4):
+            fruit = T.create_sphere(rng.uniform(0.03, 0.05), resolution=12)
+            fruit.translate([x + rng.uniform(-0.15, 0.15), 0.72 + rng.uniform(-0.12, 0.0), rng.uniform(0.6, 1.6)])
+            meshes.append(fruit)
+    scene = o3d.t.geometry.RaycastingScene()
+    for m in meshes:
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+    return scene
+
+
+def _render(scene, T_world_from_cam: np.ndarray, stride: int, noise: float, rng) -> np.ndarray:
+    """Depth image (480x640, metres, 0 = no hit) with every stride-th pixel rendered; noise sigma = noise * z^2."""
+    import open3d as o3d
+
+    us, vs = np.meshgrid(np.arange(0, 640, stride), np.arange(0, 480, stride))
+    d = np.stack([(us - K[0, 2]) / K[0, 0], (vs - K[1, 2]) / K[1, 1], np.ones(us.shape)], -1).reshape(-1, 3)
+    dw = d @ T_world_from_cam[:3, :3].T
+    rays = np.hstack([np.broadcast_to(T_world_from_cam[:3, 3], dw.shape), dw]).astype(np.float32)
+    z = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64).reshape(vs.shape)
+    z[~np.isfinite(z)] = 0.0
+    if noise > 0:
+        z = np.where(z > 0, z + rng.normal(0.0, 1.0, z.shape) * noise * z * z, 0.0)
+    depth = np.zeros((480, 640))
+    depth[::stride, ::stride] = z
+    return depth
+
+
+def _gt_pose(i: int) -> np.ndarray:
+    """Driving along the row with a slow wobble in yaw, pitch, lateral offset and height."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("zyx", [0.03 * np.sin(i / 10), 0.01 * np.sin(i / 7), 0.0]).as_matrix()
+    return make_T(R, [0.2 + i * SPEED_PER_FRAME, 0.01 * np.sin(i / 13), 0.005 * np.sin(i / 5)])
+
+
+@pytest.fixture(scope="module")
+def synthetic_frames():
+    """100 frames at stride 8 (the paper setting), depth 0.4-1.0 m, noise 2 mm at 1 m: (gt poses, base points)."""
+    scene = _scene(0)
+    rng = np.random.default_rng(1)
+    poses, frames = [], []
+    for i in range(100):
+        T = _gt_pose(i)
+        depth = _render(scene, T @ T_BASE_FROM_CAM, 8, 0.002, rng)
+        pts, _, _ = depth_to_points(depth, K, T_BASE_FROM_CAM, 8, 0.4, 1.0)
+        poses.append(T)
+        frames.append(pts)
+    return np.array(poses), frames
+
+
+def _run(odo: Odometry, frames):
+    return [odo.register_frame(f) for f in frames]
+
+
+def _drift(gt: np.ndarray, est: np.ndarray) -> tuple[float, float, float]:
+    G = np.array([invert(gt[0]) @ g for g in gt])
+    E = np.array([invert(est[0]) @ e for e in est])
+    dist = float(np.sum(np.linalg.norm(np.diff(G[:, :3, 3], axis=0), axis=1)))
+    err = float(np.linalg.norm(G[-1, :3, 3] - E[-1, :3, 3]))
+    rot = float(np.degrees(rotation_angle(G[-1, :3, :3].T @ E[-1, :3, :3])))
+    return dist, err, rot
+
+
+def _rpe(gt: np.ndarray, est: np.ndarray) -> tuple[float, float, float, float]:
+    """RMS per-frame relative pose error (m, deg), and the same for a camera that never moves."""
+    t, r, t0, r0 = [], [], [], []
+    for i in range(len(gt) - 1):
+        dg = invert(gt[i]) @ gt[i + 1]
+        e = invert(dg) @ (invert(est[i]) @ est[i + 1])
+        t.append(np.linalg.norm(e[:3, 3]))
+        r.append(np.degrees(rotation_angle(e[:3, :3])))
+        t0.append(np.linalg.norm(dg[:3, 3]))
+        r0.append(np.degrees(rotation_angle(dg[:3, :3])))
+    rms = lambda x: float(np.sqrt(np.mean(np.square(x))))  # noqa: E731
+    return rms(t), rms(r), rms(t0), rms(r0)
+
+
+# ------------------------------------------------------------------------------------------ units
+
+
+def test_voxel_downsample_keeps_first_point_per_voxel():
+    pts = np.array([[0.001, 0.001, 0.001], [0.009, 0.002, 0.003], [0.011, 0.0, 0.0], [0.0005, 0.0, 0.0]])
+    assert voxel_downsample_indices(pts, 0.01).tolist() == [0, 2]
+
+
+def test_voxel_store_caps_points_and_crops_by_first_point():
+    store = VoxelStore(0.1, 3)
+    pts = np.array([[0.01, 0.01, 0.01]] * 5 + [[0.5, 0.0, 0.0]])
+    acc = store.add(pts)
+    assert acc.tolist() == [0, 1, 2, 5]
+    assert store.add(np.array([[0.02, 0.02, 0.02]])).tolist() == []  # voxel full
+    assert store.crop(np.zeros(3), 0.3) == 1  # the voxel at x=0.5 leaves the radius
+    assert store.alive_mask().sum() == 3
+    store.compact()
+    assert store.n == 3
+    assert store.add(np.array([[0.55, 0.0, 0.0]])).tolist() == [0]  # a dropped voxel can be refilled
+
+
+def test_static_points_never_block_session_points():
+    """The reference code inserts reference points into the session's voxels, so a full voxel refuses the current
+    frame's points; here they are a separate store and the session map is the same with or without them."""
+    rng = np.random.default_rng(0)
+    frame = np.c_[rng.uniform(-0.3, 0.3, 2000), rng.uniform(-0.2, 0.2, 2000), np.full(2000, 0.7)]
+    plain = Odometry(min_points=10)
+    plain.register_frame(frame)
+    with_static = Odometry(min_points=10)
+    assert with_static.add_static_points(frame) > 0
+    res = with_static.register_frame(frame)
+    assert res.ok and res.iterations > 0  # registered against the static points
+    np.testing.assert_array_equal(with_static.map_points(), plain.map_points())
+    odo = Odometry(min_points=10)  # static points beyond local_map_radius_m take no part
+    odo.add_static_points(frame + [10.0, 0.0, 0.0])
+    res = odo.register_frame(frame)
+    assert res.ok and res.iterations == 0 and res.message.startswith("empty map")
+
+
+def test_cached_nearest_neighbours_are_exact(synthetic_frames, monkeypatch):
+    """Every ICP iteration's correspondences equal a brute-force nearest-neighbour search of the live map."""
+    _, frames = synthetic_frames
+    monkeypatch.setattr(Odometry, "_check_nn", True)
+    odo = Odometry()
+    results = _run(odo, frames[:25])
+    assert all(r.ok for r in results)
+    assert odo.stats["iterations"] > 50
+
+
+def test_make_odometry_reads_the_config():
+    cfg = Config()
+    cfg.dataset.depth_max_m = 1.5
+    cfg.odometry.residual = "point_to_point"
+    odo = make_odometry(cfg, make_T(None, [1.0, 2.0, 3.0]))
+    assert odo.max_range_m == 1.5 and odo.residual == "point_to_point"
+    np.testing.assert_allclose(odo.predict_next_pose()[:3, 3], [1.0, 2.0, 3.0])
+    assert make_feature_motion(cfg, None) is None
+
+
+# ------------------------------------------------------------------------------------------ synthetic accuracy
+
+
+def test_synthetic_row_drift_below_one_percent(synthetic_frames):
+    """Default (glasshouse) settings at the paper's stride 8: end-point error < 1 % of the distance travelled."""
+    gt, frames = synthetic_frames
+    results = _run(Odometry(), frames)
+    assert all(r.ok for r in results)
+    dist, err, rot = _drift(gt, np.array([r.T_world_from_base for r in results]))
+    assert dist > 1.3
+    assert err < 0.01 * dist, f"end-point error {1000 * err:.1f} mm over {dist:.2f} m"
+    assert rot < 1.0
+
+
+def test_point_to_point_residual_also_tracks(synthetic_frames):
+    """The paper's residual (KISS-ICP point-to-point) with the same scaled threshold: below 2 %."""
+    gt, frames = synthetic_frames
+    results = _run(Odometry(residual="point_to_point"), frames)
+    assert all(r.ok for r in results)
+    dist, err, _ = _drift(gt, np.array([r.T_world_from_base for r in results]))
+    assert err < 0.02 * dist
+
+
+def test_registration_is_deterministic(synthetic_frames):
+    _, frames = synthetic_frames
+    a = [r.T_world_from_base for r in _run(Odometry(), frames[:30])]
+    b = [r.T_world_from_base for r in _run(Odometry(), frames[:30])]
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+# ------------------------------------------------------------------------------------------ robustness
+
+
+@pytest.mark.parametrize("kind", ["garbage", "few"])
+def test_failing_frame_keeps_the_guess(synthetic_frames, kind, caplog):
+    gt, frames = synthetic_frames
+    rng = np.random.default_rng(3)
+    if kind == "garbage":  # a burst of random points where the plants should be
+        bad = np.c_[rng.uniform(-0.5, 0.5, 3000), rng.uniform(0.0, 3.0, 3000), rng.uniform(-1.0, 2.0, 3000)]
+    else:  # the depth camera returned almost nothing
+        bad = frames[40][:20]
+    odo = Odometry()
+    results = []
+    for i, f in enumerate(frames):
+        if i == 40:
+            guess = odo.predict_next_pose()
+            n_map = odo.local_map.n
+            with caplog.at_level(logging.WARNING, logger="fruittrack.odometry"):
+                res = odo.register_frame(bad)
+            assert not res.ok
+            assert np.array_equal(res.T_world_from_base, guess)
+            assert odo.local_map.n == n_map  # nothing of the bad frame entered the map
+            assert "keeping the guess" in caplog.text
+            results.append(res)
+            continue
+        results.append(odo.register_frame(f))
+    assert sum(not r.ok for r in results) == 1
+    est = np.array([r.T_world_from_base for r in results])
+    dist, err, _ = _drift(gt, est)
+    assert err < 0.01 * dist
+
+
+def test_divergent_icp_is_refused():
+    """A guess far from the truth makes the ICP correct by more than max_correction_m: refused, guess kept."""
+    rng = np.random.default_rng(0)
+    blobs = [rng.normal(c, 0.02, (300, 3)) for c in rng.uniform([-0.4, -0.3, 0.5], [0.4, 0.3, 0.9], (20, 3))]
+    cloud = np.vstack(blobs)
+    odo = Odometry(max_correction_m=0.01, max_correction_deg=0.5)
+    odo.register_frame(cloud)
+    res = odo.register_frame(cloud + [0.05, 0.0, 0.0])
+    assert not res.ok and "correction" in res.message
+    np.testing.assert_array_equal(res.T_world_from_base, np.eye(4))
+
+
+# ------------------------------------------------------------------------------------------ real data
+
+
+def _real_run(root: Path, stride: int, odo: Odometry, features: FeatureMotion | None = None,
+              depth=(0.3, 4.0)):
+    from fruittrack.io import Sequence
+
+    seq = Sequence(root)
+    cam = seq.camera
+    est, results = [], []
+    for i in range(len(seq)):
+        depth_m = seq.read_depth(i)
+        pts, _, _ = depth_to_points(depth_m, cam.K, cam.T_base_from_cam, stride, *depth)
+        guess = None
+        if features is not None:
+            delta = features.estimate(seq.read_rgb(i), depth_m)
+            guess = None if delta is None else odo.last_pose @ delta
+        res = odo.register_frame(pts, T_guess=guess)
+        results.append(res)
+        est.append(res.T_world_from_base)
+    return seq.gt_poses, np.array(est), results
+
+
+# TUM depth reaches ~4 m: depth gate 0.3-4 m (max_range accordingly), 2 cm map voxels (3 cm ICP source), and a
+# local map radius of 8 m (2 x range, as the reference's 3 x range would be for a 1 m gate). stride 4.
+TUM_SETTINGS = dict(voxel_size_m=0.02, frame_voxel_size_m=0.03, local_map_radius_m=8.0, max_range_m=4.0)
+
+
+@pytest.mark.skipif(not TUM.is_dir(), reason=f"real data not available ({TUM})")
+def test_tum_fr1_xyz_relative_pose_error():
+    """35 frames of TUM fr1/xyz against motion capture: measured RPE 4.96 mm / 0.39 deg per frame against 11.9 mm /
+    0.62 deg for a camera that stands still (RMS). The rotation floor is the data's: the depth frames are paired
+    with the colour timestamps (up to 20 ms apart), and Open3D's point-to-plane ICP scores the same (4.6 mm /
+    0.37 deg)."""
+    gt, est, results = _real_run(TUM, 4, Odometry(**TUM_SETTINGS))
+    assert all(r.ok for r in results)
+    t, r, t0, r0 = _rpe(gt, est)
+    assert 0.011 < t0 < 0.013 and 0.55 < r0 < 0.7  # the standing-still reference
+    assert t < 0.5 * t0, f"RPE {1000 * t:.2f} mm vs standing still {1000 * t0:.2f} mm"
+    assert r < 0.7 * r0, f"RPE {r:.3f} deg vs standing still {r0:.3f} deg"
+    dist, err, _ = _drift(gt, est)
+    assert err < 0.08 * dist  # 26 mm over 0.39 m measured
+
+
+@pytest.mark.skipif(not SLAMBOOK.is_dir(), reason=f"real data not available ({SLAMBOOK})")
+def test_slambook_large_motion_needs_the_feature_guess():
+    """Five frames 0.2-0.7 m and up to 25 degrees apart. Constant velocity fails (every ICP is refused and the pose
+    kept: errors as large as the motion); with the ORB + PnP guess every frame registers, errors 2-8 cm / 0.3-1.8
+    degrees (measured 48, 38, 79, 23 mm)."""
+    cv_gt, cv_est, cv_results = _real_run(SLAMBOOK, 4, Odometry(**TUM_SETTINGS))
+    assert sum(not r.ok for r in cv_results[1:]) >= 3
+    seq_cam = __import__("fruittrack.io", fromlist=["Sequence"]).Sequence(SLAMBOOK).camera
+    fm = FeatureMotion(seq_cam.K, seq_cam.T_base_from_cam, 0.3, 10.0)
+    gt, est, results = _real_run(SLAMBOOK, 4, Odometry(**TUM_SETTINGS), features=fm)
+    assert all(r.ok for r in results)
+    for i in range(len(gt) - 1):
+        dg = invert(gt[i]) @ gt[i + 1]
+        e = invert(dg) @ (invert(est[i]) @ est[i + 1])
+        assert np.linalg.norm(e[:3, 3]) < 0.1
+        assert np.degrees(rotation_angle(e[:3, :3])) < 3.0
