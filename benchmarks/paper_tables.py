@@ -403,6 +403,21 @@ def gt_displacements(s0: Path, s1: Path) -> list:
 # ------------------------------------------------------------------------------------------------ orchestration
 
 
+def library_state() -> dict:
+    """Uncommitted changes under src/ and a hash of the library's source (to notice edits during a run)."""
+    h = hashlib.sha1()
+    for p in sorted((ROOT / "src" / "fruittrack").rglob("*.py")):
+        h.update(str(p.relative_to(ROOT)).encode())
+        h.update(p.read_bytes())
+    try:
+        st = subprocess.run(["git", "status", "--porcelain", "--", "src"], cwd=ROOT, capture_output=True,
+                            text=True).stdout.split("\n")
+        dirty = [line[3:] for line in st if line.strip()]
+    except OSError:
+        dirty = []
+    return {"src_hash": h.hexdigest()[:12], "dirty_files": dirty, "dirty": bool(dirty)}
+
+
 def default_frames(row_length_m: float) -> int:
     from fruittrack.config import load_config
     from fruittrack.simulation import default_frames as df
@@ -418,6 +433,7 @@ def run_all(args, log) -> dict:
         shutil.rmtree(runs_dir)
     runs_dir.mkdir(parents=True)
     t_all = time.perf_counter()
+    S.update(library_state())
     info = {"settings": S, "machine": machine(), "command": " ".join(["benchmarks/paper_tables.py"] + sys.argv[1:]),
             "load_average_start": os.getloadavg(), "phases_s": {}}
 
@@ -528,6 +544,7 @@ def run_all(args, log) -> dict:
     gt_disp = {regime: {s: gt_displacements(sess(regime, s, 0), sess(regime, s, 1)) for s in seeds}
                for regime in REGIMES}
     info["wall_s"] = round(time.perf_counter() - t_all, 1)
+    info["library_changed_during_run"] = library_state()["src_hash"] != S["src_hash"]
     return {"info": info, "runs": list(runs.values()), "timing": timing, "scaling": scaling, "gt_displacement": gt_disp}
 
 
@@ -542,12 +559,15 @@ def timed_worker(spec: dict) -> dict:
     cfg = load_config(None, spec["sets"])
     out = Path(spec["out"])
     t0 = time.perf_counter()
+    ru0 = resource.getrusage(resource.RUSAGE_SELF)
     if spec["kind"] == "map":
         res = run_map(Path(spec["seq"]), out, cfg, overwrite=True)
     else:
         res = run_associate(Path(spec["ref_out"]), Path(spec["seq"]), out, cfg, overwrite=True)
     wall = time.perf_counter() - t0
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    ru1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+    rss = ru1.ru_maxrss / 1024.0
     n_points = None
     try:
         import numpy as np
@@ -558,7 +578,8 @@ def timed_worker(spec: dict) -> dict:
         pass
     if not spec.get("keep"):
         shutil.rmtree(out, ignore_errors=True)
-    return {"summary": res.summary(), "wall_s": round(wall, 2), "peak_rss_mb": round(rss, 1),
+    return {"summary": res.summary(), "wall_s": round(wall, 2), "cpu_s": round(cpu, 2),
+            "cpu_ms_per_frame": round(1000 * cpu / max(res.frames, 1), 1), "peak_rss_mb": round(rss, 1),
             "rss_after_import_mb": round(rss0, 1), "map_points": n_points}
 
 
@@ -659,10 +680,13 @@ def checks(T: dict) -> list:
                 for ours in (OURS, "centers3d_paper"):
                     if rows.get(ours) is None:
                         continue
-                    others = {k: rows.get(k) for k in ("centers2d", "iou", "centers2d_merge", "iou_merge") if k in rows}
-                    ok = all(v is None or rows[ours] > v for v in others.values())
+                    base = {k: rows.get(k) for k in ("centers2d", "iou") if k in rows}
+                    merged = {k: rows.get(k) for k in ("centers2d_merge", "iou_merge") if k in rows}
                     out.append({"table": table, "block": block, "regime": regime or "-", "variant": ours,
-                                "recall": rows[ours], "others": others, "beats_2d": ok})
+                                "recall": rows[ours], "others": base, "merged": merged,
+                                "beats_2d": all(v is None or rows[ours] > v for v in base.values()),
+                                "beats_2d_merged": (all(v is None or rows[ours] > v for v in merged.values())
+                                                    if merged else None)})
     return out
 
 
@@ -685,8 +709,10 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
           f"{info['phases_s']['runs']:.0f} s, timing and scaling {info['phases_s']['timing_and_scaling']:.0f} s; "
           f"{S['jobs']} jobs).", "",
           f"Machine: {m['cpu']}, {m['cores']} cores, {m['system']}, Python {m['python']}; {m['date']}, commit "
-          f"{m['commit'] or '?'}{' + uncommitted changes' if S.get('dirty') else ''}. Load average at start "
-          f"{info['load_average_start'][0]:.2f}, at the timing phase {info['load_average_timing'][0]:.2f}.", "",
+          f"{m['commit'] or '?'}{' + uncommitted changes to ' + ', '.join(S['dirty_files']) if S.get('dirty') else ''}. Load average at start "
+          f"{info['load_average_start'][0]:.2f}, at the timing phase {info['load_average_timing'][0]:.2f}."
+          + (" **The library's source changed during the run.**" if info.get("library_changed_during_run") else ""),
+          "",
           f"Data: {S['seeds']} seed(s) per regime, rows of {S['row_length_m']:g} m "
           f"({default_frames(S['row_length_m'])} frames per session at 0.2 m/s and 15 fps, 640x480), two sessions "
           f"per pair; regimes `easy` (mean fruit displacement {100 * REGIMES['easy']:.0f} cm, like the paper's "
@@ -698,14 +724,19 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
                                    for v in VARIANTS), ""]
 
     # ---- headline
-    L += ["## Does the 3D method beat the 2D baselines on association recall?", ""]
+    L += ["## Does the 3D method beat the 2D baselines on association recall?", "",
+          "The paper's baselines are Centers2d and IoU as the reference code runs them (previous frame / nearest "
+          "reference frame only). fruittrack's post-session fragment merging (`tracking.merge_fragments`, on by "
+          "default for every method) is a 3D step; the \"+ merging\" columns show the 2D methods with it.", ""]
     rows = []
     for c in C:
-        others = ", ".join(f"{VARIANTS[k]['label']} {pct(v)}" for k, v in c["others"].items())
-        rows.append([{"table3": "III (intra)", "table4": "IV (inter)"}[c["table"]], BLOCKS[c["block"]]["label"],
-                     c["regime"], VARIANTS[c["variant"]]["label"], pct(c["recall"]), others,
-                     "yes" if c["beats_2d"] else "**no**"])
-    L += md_table(["Table", "Detector", "Regime", "3D variant", "Recall [%]", "2D baselines [%]", "Beats all"], rows)
+        yn = lambda b: "-" if b is None else ("yes" if b else "**no**")  # noqa: E731
+        rows.append([{"table3": "III (intra)", "table4": "IV (inter)"}[c["table"]], c["block"], c["regime"],
+                     VARIANTS[c["variant"]]["label"], pct(c["recall"]), pct(c["others"].get("centers2d")),
+                     pct(c["others"].get("iou")), yn(c["beats_2d"]), pct(c["merged"].get("centers2d_merge")),
+                     pct(c["merged"].get("iou_merge")), yn(c["beats_2d_merged"])])
+    L += md_table(["Table", "Detector", "Regime", "3D variant", "3D Rec [%]", "Centers2d", "IoU",
+                   "Beats paper baselines", "Centers2d + merging", "IoU + merging", "Beats them too"], rows)
     L.append("")
 
     # ---- Table I
@@ -739,7 +770,8 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
           f"One run at a time in a fresh subprocess, nothing else of this benchmark running (other users of the "
           f"machine may be: load average {info['load_average_timing'][0]:.2f}), easy pair of seed 0, "
           "Centers3d (fruittrack default). Hz and ms/frame are wall-clock over the frame loop (summary.json "
-          "`seconds`); the stages are the per-frame means of summary.json `stage_ms`. `read` and `segmentation` "
+          "`seconds`); CPU ms/frame is the process's user+system CPU time over the whole run (all threads, "
+          "including writing the outputs) per frame, the steadier figure on a shared machine; the stages are the per-frame means of summary.json `stage_ms`. `read` and `segmentation` "
           "run in the prefetch thread when `dataset.prefetch_frames` > 0 (then `wait` is the time the main loop "
           "waited for them, and stages overlap: they need not add up to ms/frame). \"Without segmentation\" is "
           "the `masks` segmenter (it reads the GT instance PNG). The ONNX model is a YOLOv8n-seg for apples: on "
@@ -762,8 +794,9 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
             paper = (f"CPU+GPU (YOLO on GPU): {PAPER['table2']['CPU+GPU']['hz']} Hz, "
                      f"{PAPER['table2']['CPU+GPU']['ms']} ms")
         rows.append([t["stage"], t["label"], sm["frames"], f"{hz:.1f}", f"{1000 / hz:.1f}" if hz else "-",
-                     *[f"{sm['stage_ms'].get(k, 0):.1f}" for k in stage_keys], f"{t['peak_rss_mb']:.0f}", paper, anchor])
-    L += md_table(["Stage", "Segmentation", "Frames", "Hz", "ms/frame", *[f"{k} [ms]" for k in stage_keys],
+                     t.get("cpu_ms_per_frame", "-"), *[f"{sm['stage_ms'].get(k, 0):.1f}" for k in stage_keys],
+                     f"{t['peak_rss_mb']:.0f}", paper, anchor])
+    L += md_table(["Stage", "Segmentation", "Frames", "Hz", "ms/frame", "CPU ms/frame", *[f"{k} [ms]" for k in stage_keys],
                    "Peak RSS [MB]", "Paper (i9-10980XE, different data)", "Reference code (anchor)"], rows)
     pool_hz = {r["variant"]: mean(r["hz"]) for r in T["table3"] if r["block"] == "emulator"}
     L += ["", f"For comparison, the map runs of Table III inside the pool ({S['jobs']} jobs on {m['cores']} cores, "
@@ -888,11 +921,12 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
             dn = sm["frames"] - prev["summary"]["frames"]
             marg = f"{1000 * (sm['seconds'] - prev['summary']['seconds']) / dn:.1f}" if dn > 0 else "-"
         rows.append([f"{r['row_length_m']:g}", sm["frames"], f"{sm['fps']:.1f}", f"{1000 / sm['fps']:.1f}", marg,
+                     r.get("cpu_ms_per_frame", "-"),
                      f"{sm['stage_ms'].get('odometry', 0):.1f}", f"{sm['stage_ms'].get('tracking', 0):.1f}",
                      f"{sm['stage_ms'].get('mapping', 0):.1f}", sm["fruits"], r.get("map_points") or "-",
                      f"{r['rss_after_import_mb']:.0f}", f"{r['peak_rss_mb']:.0f}"])
         prev = r
-    L += md_table(["Row [m]", "Frames", "Hz", "ms/frame", "Marginal ms/frame", "odometry [ms]", "tracking [ms]",
+    L += md_table(["Row [m]", "Frames", "Hz", "ms/frame", "Marginal ms/frame", "CPU ms/frame", "odometry [ms]", "tracking [ms]",
                    "mapping [ms]", "Fruits", "Map points", "RSS after import [MB]", "Peak RSS [MB]"], rows)
     L.append("")
     return "\n".join(L) + "\n"
@@ -924,11 +958,6 @@ def main() -> None:
     R = run_all(args, log)
     S = R["info"]["settings"]
     S["jobs"] = args.jobs
-    try:
-        S["dirty"] = bool(subprocess.run(["git", "status", "--porcelain", "--", "src"], cwd=ROOT, capture_output=True,
-                                         text=True).stdout.strip())
-    except OSError:
-        S["dirty"] = None
     T = aggregate(R)
     C = checks(T)
     name = "paper_tables" if S["mode"] == "full" else "paper_tables_quick"

@@ -24,7 +24,7 @@ segmentation:
     mask_mode: polygon
   emulator:
     recall: 0.5
-    false_positives_per_frame: 0.15
+    false_positives_per_frame: 0.8
     mask_morph_px: 2
     box_jitter_px: 3.0
     min_visible_px: 30
@@ -58,6 +58,7 @@ odometry:
 tracking:
   method: centers3d
   gate_m: 0.0707
+  centroid: center
   update: overwrite
   gate_px: 17.32
   min_iou: 0.1
@@ -75,9 +76,12 @@ alignment:
   ransac_confidence: 0.999
   min_fitness: 0.3
   max_rmse_m: 0.02
+  max_ambiguity: 0.8
 association:
   ref_gate_m: 0.2345
   final_assignment: hungarian
+  adaptive_gate: true
+  adaptive_min_pairs: 10
 evaluation:
   sphere_iou_threshold: 0.25
   min_observations: 3

@@ -69,9 +69,14 @@ def test_merge_fragments_joins_disjoint_nearby_tracks_only():
     assert joins == {2: 1}
 
 
-def test_hungarian_gated_maximises_matches():
+def test_hungarian_gated_minimises_cost_with_unpaired_penalty():
     cost = np.array([[0.1, 0.2], [0.15, 9.0]])
-    assert sorted(hungarian_gated(cost, 1.0)) == [(0, 1), (1, 0)]  # greedy would take (0,0) and lose row 1
+    assert sorted(hungarian_gated(cost, 1.0)) == [(0, 1), (1, 0)]  # 0.35 < 0.1 + two unpaired (1.0)
+    # a far second pair is not forced: the near pair (0.03) beats two pairs of 0.15 + 0.17
+    cost = np.array([[0.03, 0.15], [0.17, 9.0]])
+    assert hungarian_gated(cost, 0.2345) == [(0, 0)]
+    assert hungarian_gated(cost, 0.02) == []
+    assert hungarian_gated(np.zeros((0, 3)), 1.0) == []
 
 
 def test_inter_session_ids_reference_new_and_missing():

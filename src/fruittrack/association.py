@@ -9,7 +9,8 @@ Two rules, selected by ``association.final_assignment``:
 - ``hungarian`` (default): the current session is tracked on its own (Sec. III-B), and at the end of the session
   whole tracks are assigned one-to-one to reference fruits by minimum total centroid distance within the wide gate
   (Kuhn's Hungarian method), so no reference id can end up on two fruits; fragments of one fruit (never seen in the
-  same frame, centroids within the intra-session gate) share an id.
+  same frame, centroids within the intra-session gate) share an id. With ``adaptive_gate`` the wide gate is then
+  narrowed to the displacements this pair of sessions actually shows (see :func:`adaptive_gate`).
 """
 
 from __future__ import annotations
@@ -35,22 +36,47 @@ class AssociationResult:
 
 
 def hungarian_gated(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
-    """One-to-one pairs with cost <= gate: the most pairs, then the least total cost."""
+    """Minimum-cost one-to-one pairs where leaving a row or a column unpaired costs ``gate / 2``.
+
+    A pair is therefore kept only when it is cheaper than leaving both of its members alone (cost < gate), and a
+    far pair is never forced just to pair more: a harvested fruit's id is not handed to a new fruit nearby when that
+    would push the true owner of another id away.
+    """
     from scipy.optimize import linear_sum_assignment
 
-    if cost.size == 0:
+    n, m = cost.shape
+    if n == 0 or m == 0:
         return []
-    feasible = cost <= gate
-    big = 1.0 + float(np.where(feasible, cost, 0).sum()) * 2 + gate * cost.shape[0]
-    r, c = linear_sum_assignment(np.where(feasible, cost, big))
-    return [(int(i), int(j)) for i, j in zip(r, c) if feasible[i, j]]
+    big = 1e6 * (1.0 + gate)
+    half = gate / 2.0
+    full = np.full((n + m, m + n), big)
+    full[:n, :m] = np.where(cost < gate, cost, big)
+    full[:n, m:][np.diag_indices(n)] = half  # row i unpaired
+    full[n:, :m][np.diag_indices(m)] = half  # column j unpaired
+    full[n:, m:] = 0.0
+    r, c = linear_sum_assignment(full)
+    return [(int(i), int(j)) for i, j in zip(r, c) if i < n and j < m and cost[i, j] < gate]
+
+
+def adaptive_gate(distances: np.ndarray, gate: float, min_pairs: int) -> float:
+    """Tukey's far-out fence on the displacements of a first assignment: Q3 + 3 IQR, never above ``gate``.
+
+    Fruits of one row move by similar amounts between two sessions (seed 000 Table V: 3-5 cm after days, ~17 cm
+    on a row that was worked on); a pair far outside that spread is more likely a new fruit beside a harvested one.
+    The fence suits the skewed distribution of displacement lengths better than a symmetric rule.
+    """
+    if len(distances) < min_pairs:
+        return gate
+    q1, q3 = np.percentile(distances, [25, 75])
+    return float(min(gate, q3 + 3.0 * (q3 - q1)))
 
 
 class InterSessionAssociator:
     """Per-frame ``step`` like the intra-session trackers; ``finish`` gives the final ids."""
 
     def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, ref_gate_m: float, gate_m: float,
-                 update: str = "overwrite", final_assignment: str = "hungarian", merge: bool = True):
+                 update: str = "overwrite", final_assignment: str = "hungarian", merge: bool = True,
+                 adaptive: bool = True, adaptive_min_pairs: int = 10):
         if final_assignment not in ("hungarian", "greedy"):
             raise ValueError(f"unknown final assignment {final_assignment!r}")
         self.ref_ids = np.asarray(ref_ids, np.int64)
@@ -58,6 +84,8 @@ class InterSessionAssociator:
         self.ref_gate_m, self.gate_m = ref_gate_m, gate_m
         self.mode = final_assignment
         self.merge = merge
+        self.adaptive, self.adaptive_min_pairs = adaptive, adaptive_min_pairs
+        self.gate_used_m = ref_gate_m
         self.first_new_id = int(self.ref_ids.max()) + 1 if len(self.ref_ids) else 1
         if self.mode == "hungarian":
             self.session = Centers3DTracker(gate_m, update)
@@ -106,7 +134,15 @@ class InterSessionAssociator:
 
         tracks = list(self.session.book.tracks.values())
         cents = np.array([t.robust_centroid() for t in tracks]).reshape(-1, 3)
-        pairs = hungarian_gated(pairwise_distances(cents, self.ref_centroids), self.ref_gate_m)
+        dist = pairwise_distances(cents, self.ref_centroids)
+        pairs = hungarian_gated(dist, self.ref_gate_m)
+        if self.adaptive and pairs:
+            self.gate_used_m = adaptive_gate(np.array([dist[r, c] for r, c in pairs]), self.ref_gate_m,
+                                             self.adaptive_min_pairs)
+            if self.gate_used_m < self.ref_gate_m:
+                log.info("inter-session gate narrowed from %.3f m to %.3f m (Tukey fence on %d first matches)",
+                         self.ref_gate_m, self.gate_used_m, len(pairs))
+                pairs = hungarian_gated(dist, self.gate_used_m)
         anchors = {tracks[r].id: int(self.ref_ids[c]) for r, c in pairs}
         joins = merge_fragments(tracks, self.gate_m, anchors) if self.merge else {}
         # every group of joined tracks takes the anchor's reference id, or a new id above all reference ids

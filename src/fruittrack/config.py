@@ -110,9 +110,9 @@ class SegmentationConfig:
 class OdometryConfig:
     # "icp": frame-to-local-map ICP (Sec. III-A); "given": poses.txt of the sequence (mapping-only mode).
     mode: Literal["icp", "given"] = "icp"
-    # point_to_point: the paper's / KISS-ICP's residual. point_to_plane (default): same ICP, each correspondence
-    # weighted by the map normal (n n^T + 0.1 I); on the synthetic glasshouse row at stride 8 it cuts the drift from
-    # ~6-7 % to ~1 % of the distance (docs in odometry.py).
+    # point_to_point: the paper's / KISS-ICP's residual. point_to_plane (default): the same ICP with the residual
+    # along the map point's normal (map points without a planar neighbourhood keep point-to-point); on the simulated
+    # glasshouse row at stride 8 it cuts the drift from ~6 % to ~0.3-0.5 % of the distance (see odometry.py).
     residual: Literal["point_to_plane", "point_to_point"] = "point_to_plane"
     # Reference: voxel_size = depth_max/100, frame downsampling 1.5 * voxel_size, 5 points per voxel.
     voxel_size_m: float = 0.01
@@ -145,6 +145,10 @@ class TrackingConfig:
     method: Literal["centers3d", "centers2d", "iou"] = "centers3d"
     # Reference: instance_centers_th = 0.005 m^2 on squared distance, i.e. 0.0707 m.
     gate_m: float = 0.0707
+    # surface: the box-centre pixel's 3D point, as the paper (it lies on the fruit's visible skin); center: that
+    # point pushed one estimated radius further along the viewing ray, i.e. the fruit's centre for a round fruit,
+    # which does not depend on where the fruit was seen from.
+    centroid: Literal["surface", "center"] = "center"
     # overwrite: the stored centroid is replaced by the newest (Sec. III-B, Fig. 3); cma: running mean (seed 002 Eq. 7).
     update: Literal["overwrite", "cma"] = "overwrite"
     # Reference centers2d: squared pixel distance <= 300.
@@ -189,6 +193,11 @@ class AssociationConfig:
     ref_gate_m: float = 0.2345
     # hungarian: one-to-one assignment of whole tracks at the end of the session; greedy: the paper's per-frame rule.
     final_assignment: Literal["hungarian", "greedy"] = "hungarian"
+    # Narrow the gate to what this pair of sessions shows: after a first assignment, pairs farther than
+    # Q3 + 3 IQR of the matched displacements (Tukey's far-out fence) are refused, so a fruit that appeared near
+    # a harvested one does not inherit its id. Needs at least adaptive_min_pairs matches.
+    adaptive_gate: bool = True
+    adaptive_min_pairs: int = 10
 
 
 @dataclass

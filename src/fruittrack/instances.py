@@ -5,7 +5,10 @@ Rules, in the paper's order:
    fruits of the rows behind are dropped;
 2. centroid: the bounding-box centre pixel back-projected with its depth; where that pixel has no valid depth or
    is not on the mask (a leaf in front, a hole), the mask's median depth is used instead;
-3. size: the silhouette diameter w = sqrt(box width * box height) in pixels at the fruit's depth, corrected for
+3. optionally (``centroid="center"``, not in the paper) that surface point is moved one estimated radius further
+   along the viewing ray, to the centre of a round fruit: the estimate then does not depend on the viewpoint,
+   which matters when the same fruit is compared across sessions;
+4. size: the silhouette diameter w = sqrt(box width * box height) in pixels at the fruit's depth, corrected for
    the front surface being nearer than the centre of a sphere: d = w z / (f - w/2). The geometric mean of the
    sides is less sensitive than either side to a mask that bleeds along one direction.
 """
@@ -21,7 +24,7 @@ from .tracking import FrameObservations
 
 def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_world_from_base: np.ndarray,
                       T_base_from_cam: np.ndarray, frame_index: int, depth_min_m: float, depth_max_m: float,
-                      border_px: int = 2) -> tuple[FrameObservations, np.ndarray]:
+                      centroid: str = "surface", border_px: int = 2) -> tuple[FrameObservations, np.ndarray]:
     """Detections of one frame -> (observations of the kept instances, indices of the kept detections)."""
     h, w = depth_m.shape
     T_world_from_cam = T_world_from_base @ T_base_from_cam
@@ -44,9 +47,12 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
             z = float(np.median(d))
         p_cam = backproject(np.array([float(u)]), np.array([float(v)]), np.array([z]), K)[0]
         side = float(np.sqrt(max(x2 - x1, 0) * max(y2 - y1, 0)))
+        diam = side * z / max(f - side / 2, 1.0)
+        if centroid == "center":
+            p_cam = p_cam * (1.0 + 0.5 * diam / np.linalg.norm(p_cam))
         keep.append(k)
         cents.append(transform(T_world_from_cam, p_cam[None])[0])
-        diams.append(side * z / max(f - side / 2, 1.0))
+        diams.append(diam)
         border.append(x1 <= border_px or y1 <= border_px or x2 >= w - border_px or y2 >= h - border_px)
     keep_idx = np.array(keep, dtype=np.int64)
     obs = FrameObservations(

@@ -406,8 +406,8 @@ class Odometry:
                  max_range_m: float = 1.0, max_iterations: int = 500, convergence_eps: float = 1e-4,
                  max_correction_m: float = 0.25, max_correction_deg: float = 15.0, min_points: int = 50,
                  min_fitness: float = 0.1, T_world_from_base_init: np.ndarray | None = None, *,
-                 residual: str = "point_to_plane", plane_regularization: float = 0.1,
-                 normal_radius_m: float | None = None, kernel_factor: float = 1.0, inlier_factor: float = 3.0,
+                 residual: str = "point_to_plane", plane_regularization: float = 0.001,
+                 normal_radius_m: float | None = None, normal_support_voxel_m: float | None = None, kernel_factor: float = 1.0, inlier_factor: float = 3.0,
                  integrate_failed: bool = False, map_frame_voxel_size_m: float | None = None, knn: int = 5,
                  rebuild_fraction: float = 0.2, workers: int = 1):
         for name, value in (("voxel_size_m", voxel_size_m), ("frame_voxel_size_m", frame_voxel_size_m),
@@ -439,7 +439,7 @@ class Odometry:
         self.residual = residual
         self.plane_regularization = float(plane_regularization)
         self.normal_radius_m = 3.0 * self.voxel_size_m if normal_radius_m is None else float(normal_radius_m)
-        self.normal_support_voxel_m = self.voxel_size_m
+        self.normal_support_voxel_m = self.voxel_size_m if normal_support_voxel_m is None else float(normal_support_voxel_m)
         self.kernel_factor = float(kernel_factor)
         self.inlier_radius_m = float(inlier_factor) * self.frame_voxel_size_m
         self.integrate_failed = bool(integrate_failed)
@@ -746,6 +746,7 @@ class Odometry:
         T = guess.copy()
         c = guess[:3, 3].copy()  # linearisation centre: the guess position
         ub = 2.0 * tau
+        tau2 = tau * tau
         n = len(source)
         ar = np.arange(n)
         R, t = T[:3, :3].copy(), T[:3, 3] - c
@@ -754,11 +755,13 @@ class Odometry:
         cand -= c
         q0 = Pc.copy()
         j1, gap = self._nearest_and_gap(cand, q0, D)
+        q1, n1 = cand[ar, j1], candn[ar, j1]  # the nearest candidate of every point, while it stays the nearest
         k2 = kernel * kernel
-        lam = self.plane_regularization
         planes = self.residual == "point_to_plane"
-        eye3 = np.eye(3)
-        n_corr = 0
+        lam = self.plane_regularization if planes else 1.0
+        # stacked, weighted Jacobian rows [J | r] per correspondence: one plane row (n . r) and three point rows
+        M = np.zeros((n, 4, 7))
+        M[:, 1, 0] = M[:, 2, 1] = M[:, 3, 2] = 1.0
         it = 0
         for it in range(1, self.max_iterations + 1):
             if it > 1:
@@ -768,70 +771,60 @@ class Odometry:
             # and query the trees again when even the cached set can no longer be trusted.
             mv = Pc - q0
             delta = np.sqrt(np.einsum("ij,ij->i", mv, mv))
-            j = j1.copy()
             slow = np.flatnonzero(~(delta <= gap))
+            qn, nn = q1, n1
             if len(slow):
                 diff = cand[slow] - Pc[slow, None, :]
                 d2 = np.einsum("ijk,ijk->ij", diff, diff)
                 js = np.argmin(d2, axis=1)
                 bs = np.sqrt(d2[np.arange(len(slow)), js])
                 L = D[slow] - delta[slow]
-                j[slow] = js
-                need = slow[(bs > L) & (L < tau)]
-                if len(need):
-                    c2, n2, D2 = self._candidates(trees, Pc[need] + c, ub)
+                need = (bs > L) & (L < tau)
+                if need.any():
+                    nd = slow[need]
+                    c2, n2, D2 = self._candidates(trees, Pc[nd] + c, ub)
                     c2 -= c
-                    cand[need], candn[need], D[need], q0[need] = c2, n2, D2, Pc[need]
-                    jn, gn = self._nearest_and_gap(c2, Pc[need], D2)
-                    j1[need], gap[need], j[need] = jn, gn, jn
-            qn = cand[ar, j]
-            r_all = Pc - qn
-            best = np.sqrt(np.einsum("ij,ij->i", r_all, r_all))
+                    cand[nd], candn[nd], D[nd], q0[nd] = c2, n2, D2, Pc[nd]
+                    jn, gn = self._nearest_and_gap(c2, Pc[nd], D2)
+                    j1[nd], gap[nd] = jn, gn
+                    q1[nd], n1[nd] = c2[np.arange(len(nd)), jn], n2[np.arange(len(nd)), jn]
+                    js[need] = jn
+                qn, nn = q1.copy(), n1.copy()
+                qn[slow], nn[slow] = cand[slow, js], candn[slow, js]
+            r = Pc - qn
+            r2 = np.einsum("ij,ij->i", r, r)
             if self._check_nn:  # testing aid: compare with a brute-force search over the live map
-                self._assert_exact(trees, Pc + c, best, tau)
-            corr = np.flatnonzero(best < tau)
-            n_corr = len(corr)
+                self._assert_exact(trees, Pc + c, np.sqrt(r2), tau)
+            corr = r2 < tau2
+            n_corr = int(np.count_nonzero(corr))
             if n_corr < 6:
                 raise np.linalg.LinAlgError("too few correspondences")
-            p = Pc[corr]
-            r = r_all[corr]
-            r2 = best[corr] ** 2
-            if planes:
-                nq = candn[corr, j[corr]]
-                rn = np.einsum("ij,ij->i", nq, r)
-                has = np.einsum("ij,ij->i", nq, nq) > 0.5
-                e2 = np.where(has, rn * rn + lam * r2, r2)
-                w = (k2 / (k2 + e2)) ** 2 if self.proper_kernel else k2 / (kernel + e2) ** 2
-                wpt = np.where(has, lam * w, w)
+            if planes:  # points whose map neighbour has no normal keep the full point-to-point residual
+                rn = np.einsum("ij,ij->i", nn, r)
+                lam_i = np.where(np.einsum("ij,ij->i", nn, nn) > 0.5, lam, 1.0)
+                e2 = rn * rn + lam_i * r2
             else:
-                w = wpt = (k2 / (k2 + r2)) ** 2 if self.proper_kernel else k2 / (kernel + r2) ** 2
-            # point-to-point part, J = [I, -[p]x]: from 16 weighted moments (a fixed-order column sum)
-            wp = wpt[:, None] * p
-            cols = np.empty((n_corr, 16))
-            cols[:, 0] = wpt
-            cols[:, 1:4] = wp
-            cols[:, 4:7] = wp[:, 0:1] * p
-            cols[:, 7:9] = wp[:, 1:2] * p[:, 1:]
-            cols[:, 9] = wp[:, 2] * p[:, 2]
-            cols[:, 10:13] = wpt[:, None] * r
-            cols[:, 13:16] = np.cross(wp, r)
-            s = cols.sum(axis=0)
-            S2 = np.array([[s[4], s[5], s[6]], [s[5], s[7], s[8]], [s[6], s[8], s[9]]])
-            sk = _skew(s[1:4])
-            A = np.empty((6, 6))
-            A[:3, :3] = s[0] * eye3
-            A[:3, 3:] = -sk
-            A[3:, :3] = sk
-            A[3:, 3:] = np.trace(S2) * eye3 - S2
-            b = s[10:16]
-            if planes:  # point-to-plane part, J = [n, p x n], residual n . r
-                Jn = np.empty((n_corr, 6))
-                Jn[:, :3] = nq
-                Jn[:, 3:] = np.cross(p, nq)
-                wn = w * has
-                A += np.einsum("ij,ik->jk", Jn * wn[:, None], Jn)
-                b = b + np.einsum("ij,i->j", Jn, wn * rn)
-            dx = np.linalg.solve(A, -b)
+                e2 = r2
+            w = (k2 / (k2 + e2)) ** 2 if self.proper_kernel else k2 / (kernel + e2) ** 2
+            w *= corr
+            sw_pt = np.sqrt(lam_i * w) if planes else np.sqrt(w)
+            if planes:  # plane row: J = [n, p x n], residual n . r
+                sw = np.sqrt(w)
+                M[:, 0, :3] = nn * sw[:, None]
+                M[:, 0, 3] = (Pc[:, 1] * nn[:, 2] - Pc[:, 2] * nn[:, 1]) * sw
+                M[:, 0, 4] = (Pc[:, 2] * nn[:, 0] - Pc[:, 0] * nn[:, 2]) * sw
+                M[:, 0, 5] = (Pc[:, 0] * nn[:, 1] - Pc[:, 1] * nn[:, 0]) * sw
+                M[:, 0, 6] = rn * sw
+            # point rows: J = [I, -[p]x], residual r
+            px, py, pz = Pc[:, 0] * sw_pt, Pc[:, 1] * sw_pt, Pc[:, 2] * sw_pt
+            M[:, 1, 0] = M[:, 2, 1] = M[:, 3, 2] = sw_pt
+            M[:, 1, 4], M[:, 1, 5] = pz, -py
+            M[:, 2, 3], M[:, 2, 5] = -pz, px
+            M[:, 3, 3], M[:, 3, 4] = py, -px
+            M[:, 1:, 6] = r * sw_pt[:, None]
+            Mf = M.reshape(-1, 7) if planes else M[:, 1:, :].reshape(-1, 7)
+            H = Mf.T @ Mf
+            dx = np.linalg.solve(H[:6, :6], -H[:6, 6])
             if not np.isfinite(dx).all():
                 raise np.linalg.LinAlgError("non-finite ICP step")
             dR = so3_exp(dx[3:])
@@ -845,6 +838,7 @@ class Odometry:
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = t + c
+        best = np.sqrt(r2)
         return orthonormalize(T), it, np.where(best < tau, best, np.inf), n_corr
 
 

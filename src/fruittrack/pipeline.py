@@ -188,7 +188,7 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
             on_first_frame(transform(T, pts_base))
         with timer("tracking"):
             obs, keep = observe_instances(det, frame.depth_m, cam.K, T, cam.T_base_from_cam, i, d.depth_min_m,
-                                          d.depth_max_m)
+                                          d.depth_max_m, cfg.tracking.centroid)
             ids = tracker.step(obs)
             labels_img = paint_labels(obs.masks, ids, det.scores[keep], frame.depth_m.shape)
         with timer("mapping"):
@@ -350,8 +350,9 @@ def make_associator(cfg: Config, ref):
 
     t = cfg.tracking
     if t.method == "centers3d":
-        return InterSessionAssociator(ref.fruits.ids, ref.fruits.centroids, cfg.association.ref_gate_m, t.gate_m,
-                                      t.update, cfg.association.final_assignment, t.merge_fragments)
+        a = cfg.association
+        return InterSessionAssociator(ref.fruits.ids, ref.fruits.centroids, a.ref_gate_m, t.gate_m, t.update,
+                                      a.final_assignment, t.merge_fragments, a.adaptive_gate, a.adaptive_min_pairs)
     frames = read_reference_frames(ref.root, ref.poses, ref.stems)
     return Inter2DAssociator(t.method, frames, ref.fruits.ids, t.gate_px, t.min_iou, t.update)
 
@@ -390,6 +391,7 @@ def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrit
         (stage / "associations.csv").write_text(_associations_csv(ref.fruits, fruits, res))
         n_matched = sum(1 for s in res.status.values() if s == "matched")
         extra = {"matched": n_matched, "new": len(res.status) - n_matched, "missing": int(len(res.missing_ref_ids)),
+                 "inter_session_gate_m": round(float(getattr(assoc, "gate_used_m", cfg.association.ref_gate_m)), 4),
                  "alignment": align_info, "reference": str(Path(ref_dir))}
         result = _finish_outputs(stage, run, seq, fruits, cfg, extra, Path(out))
         points, colors, labels = _read_back(stage)
