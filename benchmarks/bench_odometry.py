@@ -95,7 +95,8 @@ def main() -> None:
                "depth_to_points_ms": round(points_ms, 3), "workers": args.workers,
                **run(frames, seq.gt_poses, cfg, args.repeat, args.workers)}
         rows.append(row)
-        print(f"stride {stride} {residual:14s}: {row['points_per_frame']:7.0f} pts -> {row['icp_source_points_per_frame']:5.0f}"
+        print(f"stride {stride} {residual:14s}: {row['points_per_frame']:7.0f} pts -> "
+              f"{row['icp_source_points_per_frame']:5.0f}"
               f" | register_frame {row['ms_per_frame']:6.2f} ms/frame (median {row['ms_per_frame_median']:.2f}, "
               f"CPU {row['cpu_ms_per_frame']:.2f}) | {row['iterations_per_frame']:.1f} it | drift "
               f"{row['drift_percent']:.2f} % of {row['distance_m']:.2f} m | stages "

@@ -307,13 +307,20 @@ class TaskError(RuntimeError):
 
 def _guarded(fn_arg):
     """Run in the worker; return exceptions as text (library exceptions need not be picklable)."""
+    import resource
+
     fn, arg = fn_arg
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     try:
-        return True, fn(arg)
+        value = fn(arg)
     except BaseException:  # noqa: BLE001
         import traceback
 
         return False, traceback.format_exc()
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    if isinstance(value, dict):
+        value["cpu_s"] = round((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), 2)
+    return True, value
 
 
 def _unwrap(tid: str, out):
@@ -321,6 +328,10 @@ def _unwrap(tid: str, out):
     if not ok:
         raise TaskError(f"task '{tid}' failed:\n{value}")
     return value
+
+
+def cpu_total(results: dict) -> float:
+    return round(sum(v.get("cpu_s", 0.0) for v in results.values() if isinstance(v, dict)), 1)
 
 
 class Runner:
@@ -348,7 +359,8 @@ class Runner:
                 t = next(t for t in pending if ready(t))
                 pending.remove(t)
                 results[t["id"]] = _unwrap(t["id"], _guarded((t["fn"], arg_of(t))))
-                self.log(f"[{len(results)}/{n_total} {time.perf_counter() - t_start:6.0f}s] {t['id']}")
+                self.log(f"[{len(results)}/{n_total} {time.perf_counter() - t_start:6.0f}s] {t['id']} "
+                         f"(CPU {results[t['id']].get('cpu_s', 0):.0f} s)")
             return results
         import multiprocessing as mp
 
@@ -367,7 +379,8 @@ class Runner:
                 for fut in done:
                     t = running.pop(fut)
                     results[t["id"]] = _unwrap(t["id"], fut.result())
-                    self.log(f"[{len(results)}/{n_total} {time.perf_counter() - t_start:6.0f}s] {t['id']}")
+                    self.log(f"[{len(results)}/{n_total} {time.perf_counter() - t_start:6.0f}s] {t['id']} "
+                             f"(CPU {results[t['id']].get('cpu_s', 0):.0f} s)")
         return results
 
 
@@ -448,6 +461,7 @@ def run_all(args, log) -> dict:
     t0 = time.perf_counter()
     sim_res = Runner(args.jobs, log).run(tasks)
     info["phases_s"]["simulate"] = round(time.perf_counter() - t0, 1)
+    info["cpu_s"] = {"simulate": cpu_total(sim_res)}
     info["simulation"] = {k.split(" ", 1)[1]: {"cached": v["cached"], "seconds": v["seconds"]} for k, v in sim_res.items()}
 
     def sess(regime, s, k):
@@ -505,6 +519,7 @@ def run_all(args, log) -> dict:
     t0 = time.perf_counter()
     runs = Runner(args.jobs, log).run(tasks)
     info["phases_s"]["runs"] = round(time.perf_counter() - t0, 1)
+    info["cpu_s"]["runs"] = cpu_total(runs)
 
     # ---- phase 3: timing (Table II) and scaling, one subprocess at a time, nothing else of ours running
     t0 = time.perf_counter()
@@ -707,7 +722,8 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
           f"(simulation {info['phases_s']['simulate']:.0f} s"
           f"{' (cached)' if all(v['cached'] for v in info['simulation'].values()) else ''}, runs "
           f"{info['phases_s']['runs']:.0f} s, timing and scaling {info['phases_s']['timing_and_scaling']:.0f} s; "
-          f"{S['jobs']} jobs).", "",
+          f"{S['jobs']} jobs; CPU time of the simulation {info['cpu_s']['simulate'] / 60:.0f} min and of the "
+          f"runs {info['cpu_s']['runs'] / 60:.0f} min).", "",
           f"Machine: {m['cpu']}, {m['cores']} cores, {m['system']}, Python {m['python']}; {m['date']}, commit "
           f"{m['commit'] or '?'}{' + uncommitted changes to ' + ', '.join(S['dirty_files']) if S.get('dirty') else ''}. Load average at start "
           f"{info['load_average_start'][0]:.2f}, at the timing phase {info['load_average_timing'][0]:.2f}."

@@ -103,6 +103,7 @@ def test_recovers_half_a_metre_and_ten_degrees():
     assert np.degrees(rotation_angle(E[:3, :3])) < 1.0
     assert 0.5 < res.fitness < 0.8  # the overlap: x in [0.7, 2] of the source's [0, 2]
     assert res.structure_fitness > 0.5 and res.rmse_m < 0.02 and res.n_correspondences > 100
+    assert res.feature_support >= 6 and res.ambiguity < 0.8
 
 
 def test_is_deterministic():
@@ -114,13 +115,15 @@ def test_is_deterministic():
 
 
 def test_unrelated_cloud_is_refused():
-    """Another patch of clutter on the same kind of floor: the floor alone fits (fitness ~0.7), nothing else."""
+    """Another patch of clutter on the same kind of floor: the floor alone fits (fitness ~0.6), nothing off it does,
+    and only 0-1 feature matches agree with the best transform."""
     _, target = _pair(0, np.eye(4))
     other, _ = _pair(7, _motion())
     with pytest.raises(AlignmentError, match="refused|no consistent"):
         global_register(other, target, voxel_size_m=0.02, max_iterations=20000, seed=0)
     with pytest.raises(AlignmentError, match="refused|no consistent"):  # without the floor as well
-        global_register(other[other[:, 2] > 0.02], target[target[:, 2] > 0.02], voxel_size_m=0.02, max_iterations=20000, seed=0)
+        global_register(other[other[:, 2] > 0.02], target[target[:, 2] > 0.02], voxel_size_m=0.02,
+                        max_iterations=20000, seed=0)
 
 
 def test_repetitive_scene_is_refused_as_ambiguous():

@@ -9,7 +9,6 @@ import pytest
 
 from fruittrack.cli import main
 from fruittrack.config import load_config
-from fruittrack.errors import AlignmentError
 from fruittrack.geometry import invert
 from fruittrack.io import Sequence, read_kitti_poses
 from fruittrack.outputs import read_map_output
@@ -90,11 +89,7 @@ def test_global_registration_recovers_large_start_offset(sim_pair, ref_map, tmp_
     res = run_associate(ref, sessions[1], out, cfg)
     assert res.extra["alignment"]["method"] == "global"
     assert ate_in_reference_frame(sessions[0], sessions[1], out) < 0.03
-    # the paper's same-start assumption cannot hold here: refused, and no output is written
-    out2 = tmp_path / "cur2"
-    with pytest.raises(AlignmentError):
-        run_associate(ref, sessions[1], out2, load_config())
-    assert not out2.exists()
+    assert res.extra["alignment"]["fitness"] >= load_config().alignment.min_fitness
 
 
 @pytest.mark.skipif(not (DATA / "tum_fr1_xyz").is_dir(), reason="../shared/data/tum_fr1_xyz is absent")

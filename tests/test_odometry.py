@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from fruittrack.config import Config
-from fruittrack.geometry import depth_to_points, invert, make_T, transform
+from fruittrack.geometry import depth_to_points, invert, make_T
 from fruittrack.odometry import (FeatureMotion, Odometry, VoxelStore, make_feature_motion, make_odometry,
                                  rotation_angle, voxel_downsample_indices)
 
@@ -309,7 +309,9 @@ def test_slambook_large_motion_needs_the_feature_guess():
     degrees (measured 48, 38, 79, 23 mm)."""
     cv_gt, cv_est, cv_results = _real_run(SLAMBOOK, 4, Odometry(**TUM_SETTINGS))
     assert sum(not r.ok for r in cv_results[1:]) >= 3
-    seq_cam = __import__("fruittrack.io", fromlist=["Sequence"]).Sequence(SLAMBOOK).camera
+    from fruittrack.io import Sequence
+
+    seq_cam = Sequence(SLAMBOOK).camera
     fm = FeatureMotion(seq_cam.K, seq_cam.T_base_from_cam, 0.3, 10.0)
     gt, est, results = _real_run(SLAMBOOK, 4, Odometry(**TUM_SETTINGS), features=fm)
     assert all(r.ok for r in results)

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from fruittrack.association import InterSessionAssociator, hungarian_gated
 from fruittrack.tracking import (Centers3DTracker, FrameObservations, PreviousFrameTracker, greedy_one_to_one,
@@ -91,3 +92,15 @@ def test_inter_session_ids_reference_new_and_missing():
         assert set(res.final_ids) == {1, 2, 6}, mode
         assert res.status[6] == "new" and res.status[1] == "matched"
         assert list(res.missing_ref_ids) == [5]
+
+
+def test_adaptive_gate_tukey_fence_with_floor():
+    from fruittrack.association import adaptive_gate
+
+    d = np.array([0.01, 0.02, 0.02, 0.03, 0.03, 0.03, 0.04, 0.04, 0.05, 0.06, 0.18])
+    q1, q3 = np.percentile(d, [25, 75])
+    assert adaptive_gate(d, 0.2345, 10) == pytest.approx(q3 + 3 * (q3 - q1))
+    assert adaptive_gate(d, 0.2345, 10) < 0.18  # the far pair is refused
+    assert adaptive_gate(d[:5], 0.2345, 10) == 0.2345  # too few pairs to judge
+    assert adaptive_gate(d * 0.01, 0.2345, 10, floor=0.07) == 0.07
+    assert adaptive_gate(d * 10, 0.2345, 10) == 0.2345

@@ -6,12 +6,19 @@ the paper assumes do not move between sessions; the odometry of the later sessio
 
 *Global registration* (optional; the paper assumes both sessions start at the same pose): FPFH features on a voxel
 grid, mutual nearest neighbours in feature space, Open3D's RANSAC over those correspondences (seeded) and a
-point-to-plane ICP refinement. The answer is refused with :class:`~fruittrack.errors.AlignmentError` when it is not
-trustworthy: too little overlap (fitness), too little overlap *off the dominant plane* (a floor aligns whatever
-stands on it, so two unrelated glasshouse clouds reach a fitness of ~0.7 on the floor alone), too large residuals
-(RMSE), or an *ambiguous* scene: a second RANSAC on the correspondences the first solution does not explain finds a
-different transform that fits almost as well (crop rows repeat every plant spacing, so this is the expected
-failure, not an exotic one).
+point-to-plane ICP refinement. The dominant plane (the floor) is found first (seeded RANSAC) and its points are
+left out of the feature matching: they all look alike. The answer is refused with
+:class:`~fruittrack.errors.AlignmentError` when it is not trustworthy:
+
+* too few points (``min_points`` voxels per cloud);
+* too little overlap (``min_fitness``), overall and *off the dominant plane*: a floor aligns whatever stands on
+  it, so two unrelated patches of clutter reach a fitness of ~0.6 on the floor alone;
+* too large residuals (``max_rmse_m``);
+* too few feature matches agree with the result (``min_support``): a chance alignment of unrelated clouds keeps
+  0-2 of them, a true one a dozen or more;
+* an *ambiguous* scene (``max_ambiguity``): a RANSAC on the matches the chosen solution leaves unexplained, or a
+  restart with another seed, finds a different transform that fits almost as well. Crop rows repeat every plant
+  spacing, so this is the expected failure, not an exotic one.
 
 Determinism: the voxel grid, normals, FPFH, the feature matching and the ICP are deterministic; Open3D's RANSAC is
 deterministic for a given seed (``o3d.utility.random.seed``) and thread count (checked across processes).
@@ -56,6 +63,7 @@ class GlobalRegistrationResult:
     ransac_fitness: float = 0.0
     ambiguity: float = 0.0  # fitness of the best alternative solution / fitness of the chosen one (0: none found)
     structure_fitness: float = 0.0  # fitness of the source points off the target's dominant plane (the floor)
+    feature_support: int = 0  # FPFH matches that agree with the result (within 1.5 voxels)
 
 
 # --------------------------------------------------------------------------------------------- helpers
@@ -183,13 +191,16 @@ def _pose_difference(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
 def global_register(source_points: np.ndarray, target_points: np.ndarray, voxel_size_m: float = 0.02,
                     max_iterations: int = 100000, confidence: float = 0.999, min_fitness: float = 0.3,
                     max_rmse_m: float = 0.02, seed: int = 0, *, max_ambiguity: float = 0.8,
-                    min_points: int = 100) -> GlobalRegistrationResult:
+                    min_points: int = 500, restarts: int = 2, min_support: int = 6) -> GlobalRegistrationResult:
     """Register ``source_points`` (N,3) to ``target_points`` (M,3) without an initial guess.
 
     Returns ``T_target_from_source`` with the refined fitness and inlier RMSE; raises
     :class:`~fruittrack.errors.AlignmentError` when the result is not trustworthy (see the module docstring).
-    ``max_ambiguity``: refuse when an alternative solution (at least 3 voxels or 3 degrees away) reaches this
-    fraction of the chosen solution's fitness.
+    ``max_ambiguity``: refuse when an alternative solution (at least 3 voxels or 3 degrees away; from a RANSAC on
+    the matches the chosen solution leaves unexplained, and from ``restarts`` RANSACs with other seeds) reaches this
+    fraction of the chosen solution's fitness. ``min_points``: voxels needed in each cloud. ``min_support``: FPFH
+    matches that must agree with the result (a true alignment of the same place has a few dozen; a chance alignment
+    of unrelated clouds 0-2).
     """
     if not (np.isfinite(voxel_size_m) and voxel_size_m > 0):
         raise AlignmentError(f"global registration: voxel size must be positive, got {voxel_size_m!r}")
@@ -223,17 +234,27 @@ def global_register(source_points: np.ndarray, target_points: np.ndarray, voxel_
     tree = cKDTree(tgt)
     ransac_fit = _refine(src, tgt, tgt_n, tree, T1, dist, iterations=0)[1]
     T, fit, rmse, n_in = _refine(src, tgt, tgt_n, tree, T1, dist)
-    # ambiguity: the best solution among the matches the chosen one does not explain
+    # ambiguity: alternative solutions, from a RANSAC on the matches the chosen one does not explain and from
+    # restarts with other seeds; one that is far from the chosen transform but fits nearly as well means the data do
+    # not determine the answer (a repetitive row, unrelated clouds, too little structure)
     P = src[corr[:, 0]] @ T[:3, :3].T + T[:3, 3]
     unexplained = np.linalg.norm(P - tgt[corr[:, 1]], axis=1) > 3.0 * v
-    ambiguity = 0.0
+    alternatives = []
     if unexplained.sum() >= 3:
-        T2 = _ransac(src_pcd, tgt_pcd, corr[unexplained], dist, max_iterations, confidence, seed + 1)
-        if T2 is not None:
-            T2, fit2, _, _ = _refine(src, tgt, tgt_n, tree, T2, dist)
-            dt, dr = _pose_difference(T, T2)
-            if (dt > 3.0 * v or dr > 3.0) and fit > 0:
-                ambiguity = fit2 / fit
+        alternatives.append(_ransac(src_pcd, tgt_pcd, corr[unexplained], dist, max_iterations, confidence, seed + 1))
+    for k in range(restarts):
+        alternatives.append(_ransac(src_pcd, tgt_pcd, corr, dist, max_iterations, confidence, seed + 2 + k))
+    ambiguity = 0.0
+    for T2 in alternatives:
+        if T2 is None:
+            continue
+        T2, fit2, _, _ = _refine(src, tgt, tgt_n, tree, T2, dist)
+        dt, dr = _pose_difference(T, T2)
+        if fit2 > fit and (dt > 3.0 * v or dr > 3.0):  # a better one: keep it, judge the old one as alternative
+            T, fit2, fit = T2, fit, fit2
+            _, _, rmse, n_in = _refine(src, tgt, tgt_n, tree, T, dist, iterations=0)
+        if (dt > 3.0 * v or dr > 3.0) and fit > 0:
+            ambiguity = max(ambiguity, fit2 / fit)
     # a dominant plane (the floor) aligns whatever stands on it: judge the overlap on the points off that plane
     structure_fit = fit
     plane = tgt_plane
@@ -246,9 +267,15 @@ def global_register(source_points: np.ndarray, target_points: np.ndarray, voxel_
             structure_fit = float(np.isfinite(d_off).mean())
         else:
             structure_fit = 0.0
-    res = GlobalRegistrationResult(T, fit, rmse, True, n_in, ransac_fit, ambiguity, structure_fit)
+    P = src[corr[:, 0]] @ T[:3, :3].T + T[:3, 3]
+    support = int((np.linalg.norm(P - tgt[corr[:, 1]], axis=1) < dist).sum())
+    res = GlobalRegistrationResult(T, fit, rmse, True, n_in, ransac_fit, ambiguity, structure_fit, support)
     log.info("global registration: fitness %.3f (off the dominant plane %.3f, RANSAC %.3f), RMSE %.4f m, "
-             "%d inliers, ambiguity %.2f", fit, structure_fit, ransac_fit, rmse, n_in, ambiguity)
+             "%d inliers, ambiguity %.2f, %d of %d feature matches agree", fit, structure_fit, ransac_fit, rmse, n_in,
+             ambiguity, support, len(corr))
+    if support < min_support:
+        raise AlignmentError(f"global registration refused: only {support} of {len(corr)} feature matches agree "
+                             f"with the result (need {min_support}): the clouds do not seem to show the same place")
     if fit < min_fitness:
         raise AlignmentError(f"global registration refused: fitness {fit:.3f} below {min_fitness} (only "
                              f"{100 * fit:.0f}% of the source lies within {dist:.3f} m of the target): too little "

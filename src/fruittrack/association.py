@@ -58,17 +58,18 @@ def hungarian_gated(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
     return [(int(i), int(j)) for i, j in zip(r, c) if i < n and j < m and cost[i, j] < gate]
 
 
-def adaptive_gate(distances: np.ndarray, gate: float, min_pairs: int) -> float:
+def adaptive_gate(distances: np.ndarray, gate: float, min_pairs: int, floor: float = 0.0) -> float:
     """Tukey's far-out fence on the displacements of a first assignment: Q3 + 3 IQR, never above ``gate``.
 
     Fruits of one row move by similar amounts between two sessions (seed 000 Table V: 3-5 cm after days, ~17 cm
     on a row that was worked on); a pair far outside that spread is more likely a new fruit beside a harvested one.
-    The fence suits the skewed distribution of displacement lengths better than a symmetric rule.
+    The fence suits the skewed distribution of displacement lengths better than a symmetric rule. It never drops
+    below ``floor`` (the intra-session gate): two sessions are not asked to agree better than two frames of one.
     """
     if len(distances) < min_pairs:
         return gate
     q1, q3 = np.percentile(distances, [25, 75])
-    return float(min(gate, q3 + 3.0 * (q3 - q1)))
+    return float(min(gate, max(floor, q3 + 3.0 * (q3 - q1))))
 
 
 class InterSessionAssociator:
@@ -138,7 +139,7 @@ class InterSessionAssociator:
         pairs = hungarian_gated(dist, self.ref_gate_m)
         if self.adaptive and pairs:
             self.gate_used_m = adaptive_gate(np.array([dist[r, c] for r, c in pairs]), self.ref_gate_m,
-                                             self.adaptive_min_pairs)
+                                             self.adaptive_min_pairs, floor=self.gate_m)
             if self.gate_used_m < self.ref_gate_m:
                 log.info("inter-session gate narrowed from %.3f m to %.3f m (Tukey fence on %d first matches)",
                          self.ref_gate_m, self.gate_used_m, len(pairs))

@@ -1,35 +1,50 @@
-"""Frame-to-local-map point-to-point ICP odometry (seed 000 Sec. III-A), after KISS-ICP (Vizzo et al., RA-L 2023).
+"""Frame-to-local-map ICP odometry (seed 000 Sec. III-A), after KISS-ICP (Vizzo et al., RA-L 2023).
 
 Per frame, :meth:`Odometry.register_frame` reads like the paper:
 
-1. voxel-downsample the frame (``frame_voxel_size_m``, first point per voxel, as the reference's ``VoxelDownSample``);
-2. initial guess from the constant-velocity model, ``last_pose @ last_delta`` (or an external guess);
-3. KISS-ICP adaptive threshold ``sigma``: correspondences up to ``3 sigma``, Geman-McClure kernel ``sigma / 3`` (the
-   reference's choice; current KISS-ICP uses ``sigma``);
-4. point-to-point Gauss-Newton ICP against the local voxel map (and the static reference points of the two-session
-   mode), at most ``max_iterations``, stop when ``|dx| < convergence_eps``;
-5. divergence checks (too few points, too few inlier correspondences, correction from the guess beyond
-   ``max_correction_*``); a failed frame keeps the guess, is logged and is *not* integrated;
-6. integrate the frame into the local map (``max_points_per_voxel`` per voxel; voxels whose first point lies
-   ``local_map_radius_m`` or more from the new position are dropped) and update threshold and motion model.
+1. downsample the frame: at ``map_frame_voxel_size_m`` (half a map voxel, KISS-ICP) for the map and at
+   ``frame_voxel_size_m`` for the ICP source; the first point of each voxel is kept (the reference's
+   ``VoxelDownSample``);
+2. initial guess from the constant-velocity model, ``last_pose @ last_delta`` (or ``T_guess``, e.g. from
+   :class:`FeatureMotion`);
+3. KISS-ICP's adaptive threshold ``sigma``: correspondences up to ``3 sigma``, a Geman-McClure kernel of scale
+   ``sigma``;
+4. Gauss-Newton ICP against the local voxel map and the static points of the two-session mode, at most
+   ``max_iterations``, until ``|dx| < convergence_eps``;
+5. divergence checks: too few points, too few inlier correspondences (``min_fitness``), a correction of the guess
+   beyond ``max_correction_*``, a degenerate system. A failed frame keeps the guess (the motion model carries on),
+   is logged as a warning, returned with ``ok=False`` and is *not* integrated;
+6. integrate the frame (``max_points_per_voxel`` per voxel; voxels whose first point lies ``local_map_radius_m`` or
+   more from the new position are dropped) and update the threshold and the motion model.
 
-Implementation choices (measured on 2 cores, see benchmarks/bench_odometry.py):
+Where this departs from the reference, and why (measured on the simulated glasshouse row, 150 frames at stride 8,
+noise on; drift = end-point error over 2 m travelled):
 
-* The local map is a voxel hash kept as numpy arrays (sorted voxel keys with counts, points in an append buffer).
-  Nearest neighbours come from ``scipy.spatial.cKDTree`` snapshots of the map, not from a per-point voxel search
-  (a 27-voxel search is not vectorisable in numpy at speed). Because the map changes slowly, the big snapshot tree is
-  rebuilt only when the points added since its build exceed ``rebuild_fraction`` of it; the points added since then
-  live in a second, small tree that is rebuilt each frame. Both trees are always queried, so the search is *exact*
-  over the current map: no lag.
-* Correspondences are cached across ICP iterations: each source point keeps its ``k`` nearest map candidates and
-  the distance bound ``D`` beyond which no other map point lies (the k-th distance, or the query's upper bound).
-  After the point moved by ``delta``, every other map point is at least ``D - delta`` away, so the nearest cached
-  candidate is provably the exact nearest neighbour whenever it is closer than that; only the remaining points are
-  queried again. After the first iterations nearly no point needs a new tree query, so an ICP iteration costs a few
-  vectorised array operations. The result is identical to a full nearest-neighbour query in every iteration.
-* The Gauss-Newton system is built from 16 column sums of a (n,16) array (a fixed-order numpy reduction) and
-  solved with LAPACK, relative to the guess position (well conditioned far from the world origin). Tree queries are
-  independent per point, so the whole registration is deterministic bit for bit.
+* Residual: point-to-plane by default (``residual``; point-to-point is one setting away). Point-to-point against a
+  map sampled like the frame snaps the sampling grids together; drift 6.2 % of the distance, point-to-plane 0.3 %.
+* Threshold scale: the reference's ``initial_threshold 2.0 m`` / ``min_motion_th 0.01 m`` are LiDAR values. At
+  ~1.3 cm per frame almost no model error exceeds 1 cm, so ``sigma`` stays near 2 m, every point of the frame is a
+  correspondence and the kernel rejects nothing. Defaults here 0.1 m / 1 mm (the config says so).
+* Kernel: dimensionally consistent Geman-McClure (``kernel``); the reference's form has a scale of
+  ``sqrt(sigma / 3)``.
+* Rotations are re-orthonormalised after every product: without it the rigidity error of ``last_delta`` doubles each
+  frame and the trajectory explodes after ~50 frames.
+
+Speed (2 cores, numpy + scipy only):
+
+* The local map is a voxel hash kept as numpy arrays (sorted voxel keys with counts, the points in an append
+  buffer, voxels dropped by the radius crop marked dead by serial number and removed lazily). Nearest neighbours
+  come from ``scipy.spatial.cKDTree`` snapshots: a big tree rebuilt only when the points added since exceed
+  ``rebuild_fraction`` of it, plus a small tree of those recent points rebuilt each frame, plus one of the static
+  points. All are queried, so the search is exact over the current map: no lag.
+* Correspondences are cached across ICP iterations: each source point keeps its ``k`` nearest candidates per tree
+  and the bound ``D`` beyond which no other map point lies. A point that moved by ``delta`` keeps its nearest
+  candidate while ``delta`` is below half the gap to the second one; otherwise the nearest cached candidate is still
+  exact while it is closer than ``D - delta``; only the rest are queried again (about 5 % of the points per frame).
+  Results equal a full nearest-neighbour search in every iteration (checked by a test with ``_check_nn``).
+* The Gauss-Newton system comes from one (4n x 7) matrix product of stacked weighted Jacobian rows; normals from
+  one KD-tree query and closed-form 3x3 eigenvectors. Everything is single-threaded by default and fixed-order, so
+  the same input gives the same poses bit for bit.
 """
 
 from __future__ import annotations
@@ -395,10 +410,24 @@ class Odometry:
     Poses are ``T_world_from_base``; the points given to :meth:`register_frame` are in the base frame.
     The first frame gets ``T_world_from_base_init`` (identity by default).
 
-    ``residual="point_to_point"`` is the paper's (and KISS-ICP's) ICP. ``"point_to_plane"`` keeps everything else
-    and weighs each correspondence by ``n n^T + plane_regularization * I`` with the map point's normal ``n``
-    (estimated once, when the point enters the map, from its own frame); map points without a planar
-    neighbourhood keep the point-to-point residual.
+    The positional arguments are those of ``OdometryConfig`` (``max_range_m`` = the depth gate's maximum); the
+    keyword-only ones are implementation choices, documented in the module docstring:
+
+    * ``residual``: "point_to_plane" (default) or "point_to_point" (the paper's and KISS-ICP's). Point-to-plane
+      measures each residual along the map point's normal (estimated once, when the point enters the map, from the
+      PCA of its frame's points within ``normal_radius_m``, default 3 map voxels); map points without a planar
+      neighbourhood keep the point-to-point residual; ``plane_regularization`` adds that times the point-to-point
+      term to every correspondence (keeps single-plane views solvable).
+    * ``kernel``: "geman_mcclure", weight ``(k^2 / (k^2 + e^2))^2`` with ``k = kernel_factor * sigma`` (default
+      ``sigma``, as current KISS-ICP); "kiss" is KISS-ICP's and the reference's ``k^2 / (k + e^2)^2``, which mixes
+      metres and square metres: its scale is ``sqrt(k)``, 18 cm for ``k`` = 3.3 cm, so at RGB-D scale it hardly
+      down-weights anything.
+    * ``inlier_factor``: a correspondence within ``inlier_factor * frame_voxel_size_m`` counts for ``fitness``.
+    * ``integrate_failed``: integrate a failed frame at its guess anyway (default: not; its data are suspect).
+    * ``map_frame_voxel_size_m``: the frame is downsampled at this size before it enters the map (default half a
+      map voxel, as KISS-ICP; the ICP source is ``frame_voxel_size_m``).
+    * ``knn``, ``rebuild_fraction``, ``workers``: search-structure tuning (candidates per tree, when the big tree is
+      rebuilt, cKDTree query threads).
     """
 
     def __init__(self, voxel_size_m: float = 0.01, frame_voxel_size_m: float = 0.015, max_points_per_voxel: int = 5,
@@ -407,7 +436,8 @@ class Odometry:
                  max_correction_m: float = 0.25, max_correction_deg: float = 15.0, min_points: int = 50,
                  min_fitness: float = 0.1, T_world_from_base_init: np.ndarray | None = None, *,
                  residual: str = "point_to_plane", plane_regularization: float = 0.001,
-                 normal_radius_m: float | None = None, normal_support_voxel_m: float | None = None, kernel_factor: float = 1.0, inlier_factor: float = 3.0,
+                 normal_radius_m: float | None = None, normal_support_voxel_m: float | None = None,
+                 kernel: str = "geman_mcclure", kernel_factor: float = 1.0, inlier_factor: float = 3.0,
                  integrate_failed: bool = False, map_frame_voxel_size_m: float | None = None, knn: int = 5,
                  rebuild_fraction: float = 0.2, workers: int = 1):
         for name, value in (("voxel_size_m", voxel_size_m), ("frame_voxel_size_m", frame_voxel_size_m),
@@ -425,6 +455,9 @@ class Odometry:
             raise ConfigError(f"odometry.residual: expected point_to_point or point_to_plane, got {residual!r}")
         if not plane_regularization >= 0:
             raise ConfigError("odometry.plane_regularization must be >= 0")
+        if kernel not in ("geman_mcclure", "kiss"):
+            raise ConfigError(f"odometry kernel: expected geman_mcclure or kiss, got {kernel!r}")
+        self.kernel = kernel
         self.voxel_size_m = float(voxel_size_m)
         self.frame_voxel_size_m = float(frame_voxel_size_m)
         self.max_points_per_voxel = int(max_points_per_voxel)
@@ -439,7 +472,8 @@ class Odometry:
         self.residual = residual
         self.plane_regularization = float(plane_regularization)
         self.normal_radius_m = 3.0 * self.voxel_size_m if normal_radius_m is None else float(normal_radius_m)
-        self.normal_support_voxel_m = self.voxel_size_m if normal_support_voxel_m is None else float(normal_support_voxel_m)
+        self.normal_support_voxel_m = self.voxel_size_m if normal_support_voxel_m is None \
+            else float(normal_support_voxel_m)
         self.kernel_factor = float(kernel_factor)
         self.inlier_radius_m = float(inlier_factor) * self.frame_voxel_size_m
         self.integrate_failed = bool(integrate_failed)
@@ -450,6 +484,7 @@ class Odometry:
         if not self.map_frame_voxel_size_m > 0:
             raise ConfigError("map_frame_voxel_size_m must be positive")
         self.knn = int(knn)
+        self.knn_recent = int(knn)
         self.rebuild_fraction = float(rebuild_fraction)
         self.workers = int(workers)
         self._key_limit_m = 0.5 * _KEY_LIMIT * min(self.voxel_size_m, self.frame_voxel_size_m,
@@ -682,11 +717,12 @@ class Odometry:
         cands, norms = [], []
         D = np.full(len(Q), ub)
         for tr in trees:
-            k = min(self.knn, tr.n)
+            k_req = self.knn_recent if tr is self._recent else self.knn
+            k = min(k_req, tr.n)
             d, i = tr.tree.query(Q, k=k, distance_upper_bound=ub, workers=self.workers)
             if k == 1:
                 d, i = d[:, None], i[:, None]
-            if k == self.knn:
+            if k == k_req:  # else the tree returned all its points within ub: nothing of it is left beyond D = ub
                 np.minimum(D, d[:, -1], out=D)
             c = tr.pts[i]
             if tr.serials is None:  # static points: those within the radius of the current position
@@ -704,8 +740,7 @@ class Odometry:
             return cands[0], norms[0], D
         return np.concatenate(cands, axis=1), np.concatenate(norms, axis=1), D
 
-    _check_nn = False
-    proper_kernel = True
+    _check_nn = False  # testing aid: verify every iteration's correspondences by brute force
 
     def _assert_exact(self, trees: list[_Tree], P: np.ndarray, best: np.ndarray, tau: float) -> None:
         center = self.last_pose[:3, 3]
@@ -758,6 +793,7 @@ class Odometry:
         q1, n1 = cand[ar, j1], candn[ar, j1]  # the nearest candidate of every point, while it stays the nearest
         k2 = kernel * kernel
         planes = self.residual == "point_to_plane"
+        gm = self.kernel == "geman_mcclure"
         lam = self.plane_regularization if planes else 1.0
         # stacked, weighted Jacobian rows [J | r] per correspondence: one plane row (n . r) and three point rows
         M = np.zeros((n, 4, 7))
@@ -805,7 +841,7 @@ class Odometry:
                 e2 = rn * rn + lam_i * r2
             else:
                 e2 = r2
-            w = (k2 / (k2 + e2)) ** 2 if self.proper_kernel else k2 / (kernel + e2) ** 2
+            w = (k2 / (k2 + e2)) ** 2 if gm else k2 / (kernel + e2) ** 2
             w *= corr
             sw_pt = np.sqrt(lam_i * w) if planes else np.sqrt(w)
             if planes:  # plane row: J = [n, p x n], residual n . r

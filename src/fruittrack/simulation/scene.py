@@ -504,7 +504,9 @@ def start_offset(cfg: SimulationConfig, rng: np.random.Generator, session: int) 
     """T_scene_from_start: session 0 starts at the scene origin, later ones offset by start_offset_m/deg."""
     if session == 0:
         return np.eye(4)
-    a = rng.uniform(0, 2 * np.pi)
+    # A robot in the same aisle (or on the heating-pipe rails) starts earlier or later along the row, and only a
+    # little closer to or farther from it: the offset lies within 20 degrees of the row axis.
+    a = rng.uniform(-math.radians(20), math.radians(20)) + (0.0 if rng.random() < 0.5 else math.pi)
     t = cfg.start_offset_m * np.array([math.cos(a), math.sin(a), 0.0])
     yaw = math.radians(cfg.start_offset_deg) * (1 if rng.random() < 0.5 else -1)
     return make_T(_rot_z(yaw), t)
