@@ -29,6 +29,7 @@ segmentation:
     box_jitter_px: 3.0
     min_visible_px: 30
     seed: 0
+    miss_correlation_frames: 2.5
   color:
     min_saturation: 90
     min_value: 60

@@ -43,12 +43,25 @@ def associated(sim_pair, ref_map, tmp_path_factory):
     return out, res
 
 
-def test_easy_regime_masks_precision_recall(sim_pair, ref_map, associated):
-    out, res = associated
-    s = association_scores(sim_pair[0], ref_map, sim_pair[1], out)
-    assert s["both"] >= 10
+@pytest.fixture(scope="module")
+def easy_pair(tmp_path_factory):
+    """A 4 m row (300 frames per session) in the easy regime: enough fruits that one error is not 6 %."""
+    from fruittrack.simulation import simulate
+
+    root = tmp_path_factory.mktemp("easy")
+    sessions = simulate(root / "sim", load_config(None, ["simulation.row_length_m=4.0"]), sessions=2, seed=0,
+                        frames=None, regime="easy", contact_sheet=False, overwrite=False, progress=None)
+    run_map(sessions[0], root / "ref", load_config())
+    run_associate(root / "ref", sessions[1], root / "cur", load_config())
+    return sessions, root / "ref", root / "cur"
+
+
+def test_easy_regime_masks_precision_recall(easy_pair):
+    sessions, ref, cur = easy_pair
+    s = association_scores(sessions[0], ref, sessions[1], cur)
+    assert s["both"] >= 20
     assert s["recall"] >= 0.97 and s["precision"] >= 0.97, s
-    assert s["new_gt_given_new_ids"] == s["new_gt"], s
+    assert s["new_gt"] >= 2 and s["new_gt_given_new_ids"] == s["new_gt"], s
 
 
 def test_associations_csv_statuses(sim_pair, ref_map, associated):

@@ -135,3 +135,15 @@ def test_factory_and_errors(sim_pair, tmp_path):
     frame = Frame(0, "000000", np.zeros((480, 640, 3), np.uint8), np.zeros((480, 640), np.float32))
     with pytest.raises(InputError, match="000000.png"):
         DetectorEmulator(empty)(frame)
+
+
+def test_correlated_misses_keep_the_rate_and_persist(tmp_path):
+    """Misses last several frames: the detect rate stays at ``recall`` but detections come in runs."""
+    (tmp_path / "m").mkdir()
+    emu = DetectorEmulator(tmp_path / "m", recall=0.5, seed=3, miss_correlation_frames=2.5)
+    d = np.array([[emu._detected(f, t, 0.99) for t in range(1500)] for f in range(1, 40)])
+    assert abs(d.mean() - 0.5) < 0.05
+    persistence = (d[:, 1:] & d[:, :-1]).sum() / d[:, :-1].sum()
+    assert 0.8 < persistence < 0.95  # independent draws would give 0.5
+    again = DetectorEmulator(tmp_path / "m", recall=0.5, seed=3, miss_correlation_frames=2.5)
+    assert all(again._detected(5, t, 0.0) == d[4, t] for t in range(200))

@@ -246,6 +246,20 @@ def test_failing_frame_keeps_the_guess(synthetic_frames, kind, caplog):
     assert err < 0.01 * dist
 
 
+def test_lost_odometry_reseeds_the_map(synthetic_frames):
+    """After max_consecutive_failures failures in a row the frame is integrated at its guess, so the odometry
+    recovers once the camera keeps seeing the new place (here: the scene jumps by 0.6 m)."""
+    _, frames = synthetic_frames
+    odo = Odometry(max_consecutive_failures=3)
+    for f in frames[:20]:
+        assert odo.register_frame(f).ok
+    jumped = [f + [0.6, 0.0, 0.0] for f in frames[20:30]]
+    results = [odo.register_frame(f) for f in jumped]
+    assert [r.ok for r in results[:3]] == [False, False, False]
+    assert "re-seed" in results[2].message
+    assert all(r.ok for r in results[4:])
+
+
 def test_divergent_icp_is_refused():
     """A guess far from the truth makes the ICP correct by more than max_correction_m: refused, guess kept."""
     rng = np.random.default_rng(0)

@@ -71,6 +71,10 @@ class EmulatorConfig:
     box_jitter_px: float = 3.0
     min_visible_px: int = 30
     seed: int = 0
+    # Misses of a real detector last several frames (same occlusion, glare, viewpoint); 0 = independent per frame.
+    # 2.5 frames gives P(detected | detected in the previous frame) ~0.88, which is what the paper's 2D baselines
+    # imply (Table III: previous-frame matching keeps 83-89 % of the ids with the authors' YOLO).
+    miss_correlation_frames: float = 2.5
 
 
 @dataclass

@@ -50,6 +50,7 @@ Speed (2 cores, numpy + scipy only):
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -96,17 +97,18 @@ def voxel_downsample_indices(points: np.ndarray, voxel_size: float) -> np.ndarra
     return first
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def so3_exp(w: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula."""
-    theta = float(np.sqrt(w @ w))
-    K = _skew(w)
-    if theta < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
+    """Rodrigues' formula, ``R = I + a [w]x + b [w]x^2`` (scalar arithmetic: this runs once per ICP iteration)."""
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-8:  # series: a = sin(t)/t, b = (1 - cos(t))/t^2
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return np.array([[1.0 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z],
+                     [a * z + b * x * y, 1.0 - b * (x * x + z * z), -a * x + b * y * z],
+                     [-a * y + b * x * z, a * x + b * y * z, 1.0 - b * (x * x + y * y)]])
 
 
 def rotation_angle(R: np.ndarray) -> float:
@@ -423,7 +425,9 @@ class Odometry:
       metres and square metres: its scale is ``sqrt(k)``, 18 cm for ``k`` = 3.3 cm, so at RGB-D scale it hardly
       down-weights anything.
     * ``inlier_factor``: a correspondence within ``inlier_factor * frame_voxel_size_m`` counts for ``fitness``.
-    * ``integrate_failed``: integrate a failed frame at its guess anyway (default: not; its data are suspect).
+    * ``integrate_failed``: integrate a failed frame at its guess anyway (default: not, its data are suspect,
+      unless ``max_consecutive_failures`` frames in a row failed: then the map is re-seeded at the guess, or the
+      odometry would stay lost once the camera has left the mapped area).
     * ``map_frame_voxel_size_m``: the frame is downsampled at this size before it enters the map (default half a
       map voxel, as KISS-ICP; the ICP source is ``frame_voxel_size_m``).
     * ``knn``, ``rebuild_fraction``, ``workers``: search-structure tuning (candidates per tree, when the big tree is
@@ -439,7 +443,7 @@ class Odometry:
                  normal_radius_m: float | None = None, normal_support_voxel_m: float | None = None,
                  kernel: str = "geman_mcclure", kernel_factor: float = 1.0, inlier_factor: float = 3.0,
                  integrate_failed: bool = False, map_frame_voxel_size_m: float | None = None, knn: int = 5,
-                 rebuild_fraction: float = 0.2, workers: int = 1):
+                 rebuild_fraction: float = 0.2, workers: int = 1, max_consecutive_failures: int = 5):
         for name, value in (("voxel_size_m", voxel_size_m), ("frame_voxel_size_m", frame_voxel_size_m),
                             ("local_map_radius_m", local_map_radius_m), ("initial_threshold_m", initial_threshold_m),
                             ("max_range_m", max_range_m), ("convergence_eps", convergence_eps),
@@ -477,6 +481,7 @@ class Odometry:
         self.kernel_factor = float(kernel_factor)
         self.inlier_radius_m = float(inlier_factor) * self.frame_voxel_size_m
         self.integrate_failed = bool(integrate_failed)
+        self.max_consecutive_failures = max(1, int(max_consecutive_failures))
         # KISS-ICP integrates the frame downsampled at half the map voxel (its ICP source is 1.5 voxels); the
         # reference integrates the 1.5-voxel source itself.
         self.map_frame_voxel_size_m = 0.5 * self.voxel_size_m if map_frame_voxel_size_m is None \
@@ -643,7 +648,13 @@ class Odometry:
         res.T_world_from_base = res.T_guess.copy()
         self.n_failed += 1
         self.n_failed_total += 1
-        if self.integrate_failed and frame is not None:
+        reseed = self.n_failed >= self.max_consecutive_failures
+        if frame is not None and (self.integrate_failed or reseed):
+            if reseed and not self.integrate_failed:
+                log.warning("odometry: %d failed frames in a row; integrating this one at its guess to re-seed the "
+                            "local map", self.n_failed)
+                res.message += "; integrated at the guess (re-seed)"
+                self.n_failed = 0
             self._integrate(res, frame, res.T_guess)
         else:
             self._set_pose(res.T_guess)

@@ -27,7 +27,8 @@ def make_segmenter(cfg: "SegmentationConfig", sequence: "Sequence") -> Segmenter
         e = cfg.emulator
         return DetectorEmulator(masks_dir, recall=e.recall, false_positives_per_frame=e.false_positives_per_frame,
                                 mask_morph_px=e.mask_morph_px, box_jitter_px=e.box_jitter_px,
-                                min_visible_px=e.min_visible_px, seed=e.seed)
+                                min_visible_px=e.min_visible_px, seed=e.seed,
+                                miss_correlation_frames=e.miss_correlation_frames)
     if cfg.method == "color":
         from .color import ColorSegmenter
 

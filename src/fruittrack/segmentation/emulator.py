@@ -2,8 +2,12 @@
 
 What it emulates (seed 000 Table III: the authors' YOLO detects sweet peppers with precision ~0.9 and recall ~0.5):
 
-* misses: each fruit with at least ``min_visible_px`` visible pixels is detected with probability ``recall``,
-  independently per frame (fruits below ``min_visible_px`` are never detected);
+* misses: each fruit with at least ``min_visible_px`` visible pixels is detected with probability ``recall``
+  (fruits below ``min_visible_px`` are never detected). A real detector misses a fruit for several frames in a row
+  (the same occlusion, glare or viewpoint persists while the robot moves ~1.3 cm per frame), so misses are
+  correlated in time: fruit f is detected in frame t when a smooth random signal g_f(t) (unit variance, squared-
+  exponential correlation over ``miss_correlation_frames`` frames, drawn as random Fourier features seeded by
+  (seed, f)) lies below the ``recall`` quantile. ``miss_correlation_frames = 0`` draws every frame independently;
 * imprecise masks: each kept mask is eroded or dilated by a random 0..``mask_morph_px`` pixels (elliptical kernel; an
   erosion never removes more than half of the mask), as the coarse mask prototypes of YOLO-seg do;
 * imprecise boxes: the box is the mask's box plus Gaussian jitter of ``box_jitter_px`` per coordinate;
@@ -15,7 +19,8 @@ Precision therefore depends on how many fruits a frame shows: precision = recall
 detectable fruits per frame. The simulator's default row shows N ~ 15 (front and back row, >= 30 px), so the
 EmulatorConfig default rate 0.15 gives precision ~0.97; a rate of ~0.8 per frame gives the paper's ~0.9.
 
-Deterministic: the random draws of a frame depend only on (seed, frame stem), through ``zlib.crc32`` of the stem.
+Deterministic: the random draws of a frame depend only on (seed, frame stem), through ``zlib.crc32`` of the stem,
+and the detect/miss signal only on (seed, fruit id, frame index).
 """
 
 from __future__ import annotations
@@ -37,7 +42,8 @@ class DetectorEmulator:
     """Ground truth of ``masks_dir/<stem>.png`` turned into noisy detections for every frame."""
 
     def __init__(self, masks_dir: str | Path, recall: float = 0.5, false_positives_per_frame: float = 0.15,
-                 mask_morph_px: int = 2, box_jitter_px: float = 3.0, min_visible_px: int = 30, seed: int = 0):
+                 mask_morph_px: int = 2, box_jitter_px: float = 3.0, min_visible_px: int = 30, seed: int = 0,
+                 miss_correlation_frames: float = 0.0):
         self.masks_dir = Path(masks_dir)
         if not self.masks_dir.is_dir():
             raise InputError(self.masks_dir, "missing; expected a folder of instance-id PNGs named like the frames "
@@ -55,11 +61,30 @@ class DetectorEmulator:
         self.jitter = float(box_jitter_px)
         self.min_px = int(min_visible_px)
         self.seed = int(seed)
+        if miss_correlation_frames < 0:
+            raise ConfigError("segmentation.emulator.miss_correlation_frames: expected >= 0, "
+                              f"got {miss_correlation_frames!r}")
+        self.corr_frames = float(miss_correlation_frames)
+        self._signals: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        from scipy.special import ndtri
+
+        self._threshold = float(ndtri(self.recall)) if 0 < self.recall < 1 else (np.inf if self.recall >= 1 else -np.inf)
         self.class_names = {0: "fruit"}
         self._kernels = {}
 
     def _rng(self, stem: str) -> np.random.Generator:
         return np.random.default_rng([self.seed % (2**63), zlib.crc32(stem.encode("utf-8"))])
+
+    def _detected(self, fid: int, t: int, keep_u: float) -> bool:
+        """Whether fruit ``fid`` is detected in frame ``t`` (see the module docstring)."""
+        if self.corr_frames <= 0:
+            return keep_u < self.recall
+        if fid not in self._signals:
+            rng = np.random.default_rng([self.seed % (2**63), int(fid), 0x5EED])
+            self._signals[fid] = (rng.normal(0.0, 1.0 / self.corr_frames, 64), rng.uniform(0, 2 * np.pi, 64))
+        w, b = self._signals[fid]
+        g = np.sqrt(2.0 / len(w)) * np.cos(w * t + b).sum()
+        return bool(g < self._threshold)
 
     def _kernel(self, r: int) -> np.ndarray:
         import cv2
@@ -87,7 +112,7 @@ class DetectorEmulator:
             keep_u, morph_u, score_u = rng.random(3)
             m = labels == fid
             area = int(m.sum())
-            if area < self.min_px or keep_u >= self.recall:
+            if area < self.min_px or not self._detected(int(fid), frame.index, keep_u):
                 continue
             k = int(np.floor(morph_u * (2 * self.morph + 1))) - self.morph if self.morph else 0
             m8 = m.astype(np.uint8)
