@@ -146,8 +146,10 @@ def _sha(obj) -> str:
 
 
 def simulator_source_hash() -> str:
+    import fruittrack.simulation as sim_pkg  # the snapshot's when one was taken
+
     h = hashlib.sha1()
-    for p in sorted((ROOT / "src" / "fruittrack" / "simulation").glob("*.py")):
+    for p in sorted(Path(sim_pkg.__file__).parent.glob("*.py")):
         h.update(p.name.encode())
         h.update(p.read_bytes())
     return h.hexdigest()[:10]
@@ -289,8 +291,7 @@ def task_run(t: dict) -> dict:
 
 
 def run_subprocess_worker(kind: str, spec: dict) -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT / "src") + os.pathsep + env.get("PYTHONPATH", "")
+    env = dict(os.environ)  # PYTHONPATH leads to the library snapshot
     p = subprocess.run([sys.executable, str(Path(__file__).resolve()), f"--_{kind}", json.dumps(spec)],
                        capture_output=True, text=True, env=env)
     if p.returncode != 0:
@@ -416,19 +417,49 @@ def gt_displacements(s0: Path, s1: Path) -> list:
 # ------------------------------------------------------------------------------------------------ orchestration
 
 
-def library_state() -> dict:
-    """Uncommitted changes under src/ and a hash of the library's source (to notice edits during a run)."""
+def source_hash(pkg: Path) -> str:
     h = hashlib.sha1()
-    for p in sorted((ROOT / "src" / "fruittrack").rglob("*.py")):
-        h.update(str(p.relative_to(ROOT)).encode())
+    for p in sorted(pkg.rglob("*.py")):
+        h.update(str(p.relative_to(pkg)).encode())
         h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def snapshot_library() -> Path:
+    """Copy src/fruittrack to benchmarks/work/paper_tables/lib/<hash>/ and import it from there, in this process, the
+    pool workers (spawn copies sys.path) and the subprocesses (PYTHONPATH): a run measures one version of the
+    library even when src/ is edited while it runs."""
+    pkg = ROOT / "src" / "fruittrack"
+    for _ in range(5):
+        h = source_hash(pkg)
+        dest = BASE / "lib" / h
+        if not (dest / "fruittrack" / "__init__.py").is_file():
+            tmp = BASE / "lib" / f".{h}.{os.getpid()}"
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(pkg, tmp / "fruittrack", ignore=shutil.ignore_patterns("__pycache__"))
+            if source_hash(tmp / "fruittrack") != h:  # edited while copying: try again
+                shutil.rmtree(tmp, ignore_errors=True)
+                continue
+            shutil.rmtree(dest, ignore_errors=True)
+            tmp.rename(dest)
+        if "fruittrack" in sys.modules:
+            raise RuntimeError("fruittrack was imported before the snapshot")
+        sys.path.insert(0, str(dest))
+        os.environ["PYTHONPATH"] = str(dest) + os.pathsep + os.environ.get("PYTHONPATH", "")
+        return dest
+    raise RuntimeError("src/fruittrack keeps changing; cannot take a consistent snapshot")
+
+
+def library_state(pkg: Path | None = None) -> dict:
+    """Uncommitted changes under src/ and a hash of the library's source (to notice edits during a run)."""
+    h = source_hash(pkg or (ROOT / "src" / "fruittrack"))
     try:
         st = subprocess.run(["git", "status", "--porcelain", "--", "src"], cwd=ROOT, capture_output=True,
                             text=True).stdout.split("\n")
         dirty = [line[3:] for line in st if line.strip()]
     except OSError:
         dirty = []
-    return {"src_hash": h.hexdigest()[:12], "dirty_files": dirty, "dirty": bool(dirty)}
+    return {"src_hash": h, "dirty_files": dirty, "dirty": bool(dirty)}
 
 
 def default_frames(row_length_m: float) -> int:
@@ -724,10 +755,13 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
           f"{info['phases_s']['runs']:.0f} s, timing and scaling {info['phases_s']['timing_and_scaling']:.0f} s; "
           f"{S['jobs']} jobs; CPU time of the simulation {info['cpu_s']['simulate'] / 60:.0f} min and of the "
           f"runs {info['cpu_s']['runs'] / 60:.0f} min).", "",
+          f"Library: `{(info.get('library') or {}).get('snapshot') or 'src/ (live)'}` (source hash {S['src_hash']}). "
           f"Machine: {m['cpu']}, {m['cores']} cores, {m['system']}, Python {m['python']}; {m['date']}, commit "
           f"{m['commit'] or '?'}{' + uncommitted changes to ' + ', '.join(S['dirty_files']) if S.get('dirty') else ''}. Load average at start "
           f"{info['load_average_start'][0]:.2f}, at the timing phase {info['load_average_timing'][0]:.2f}."
-          + (" **The library's source changed during the run.**" if info.get("library_changed_during_run") else ""),
+          + (" **The library was imported from the working tree and changed during the run.**"
+             if (info.get("library") or {}).get("working_tree_changed_during_run")
+             and not (info.get("library") or {}).get("snapshot") else ""),
           "",
           f"Data: {S['seeds']} seed(s) per regime, rows of {S['row_length_m']:g} m "
           f"({default_frames(S['row_length_m'])} frames per session at 0.2 m/s and 15 fps, 640x480), two sessions "
@@ -958,6 +992,8 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2, help="worker processes for independent runs (default 2)")
     ap.add_argument("--noise-runs", type=int, default=None, help="noise samples per level (full: 5, quick: 2)")
     ap.add_argument("--no-onnx", action="store_true", help="leave the ONNX YOLO timing out of Table II")
+    ap.add_argument("--live-library", action="store_true",
+                    help="import src/fruittrack directly instead of a snapshot taken at the start")
     ap.add_argument("--_timed", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._timed is not None:
@@ -967,11 +1003,13 @@ def main() -> None:
     def log(msg):
         print(msg, file=sys.stderr, flush=True)
 
-    try:
-        import fruittrack.alignment  # noqa: F401  (associate needs it)
-    except ModuleNotFoundError as e:
-        sys.exit(f"paper_tables: fruittrack cannot run `associate` here ({e}); see benchmarks/README.md")
+    lib = None if args.live_library else snapshot_library()
+    import fruittrack
+
+    log(f"fruittrack from {Path(fruittrack.__file__).parent}")
     R = run_all(args, log)
+    R["info"]["library"] = {"snapshot": str(lib) if lib else None,
+                            "working_tree_changed_during_run": R["info"].pop("library_changed_during_run")}
     S = R["info"]["settings"]
     S["jobs"] = args.jobs
     T = aggregate(R)

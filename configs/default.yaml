@@ -47,7 +47,7 @@ odometry:
   frame_voxel_size_m: 0.015
   max_points_per_voxel: 5
   local_map_radius_m: 3.0
-  initial_threshold_m: 0.1
+  initial_threshold_m: 0.05
   min_motion_m: 0.001
   max_iterations: 500
   convergence_eps: 0.0001
@@ -81,8 +81,10 @@ alignment:
 association:
   ref_gate_m: 0.2345
   final_assignment: hungarian
-  adaptive_gate: true
+  adaptive_gate: false
   adaptive_min_pairs: 10
+  ripening_order: true
+  max_hue_regress_deg: 30.0
 evaluation:
   sphere_iou_threshold: 0.25
   min_observations: 3

@@ -164,11 +164,13 @@ def test_static_points_never_block_session_points():
     assert res.ok and res.iterations == 0 and res.message.startswith("empty map")
 
 
-def test_cached_nearest_neighbours_are_exact(synthetic_frames, monkeypatch):
-    """Every ICP iteration's correspondences equal a brute-force nearest-neighbour search of the live map."""
+@pytest.mark.parametrize("tolerance", [0.0, None])
+def test_cached_nearest_neighbours_are_exact(synthetic_frames, monkeypatch, tolerance):
+    """Every ICP iteration's correspondences equal a brute-force nearest-neighbour search of the live map (with
+    ``nn_tolerance_m=0``), or are at most the tolerance (default 0.2 voxel) farther than the nearest."""
     _, frames = synthetic_frames
     monkeypatch.setattr(Odometry, "_check_nn", True)
-    odo = Odometry()
+    odo = Odometry(nn_tolerance_m=tolerance)
     results = _run(odo, frames[:25])
     assert all(r.ok for r in results)
     assert odo.stats["iterations"] > 50
@@ -302,10 +304,11 @@ TUM_SETTINGS = dict(voxel_size_m=0.02, frame_voxel_size_m=0.03, local_map_radius
 
 @pytest.mark.skipif(not TUM.is_dir(), reason=f"real data not available ({TUM})")
 def test_tum_fr1_xyz_relative_pose_error():
-    """35 frames of TUM fr1/xyz against motion capture: measured RPE 4.96 mm / 0.39 deg per frame against 11.9 mm /
-    0.62 deg for a camera that stands still (RMS). The rotation floor is the data's: the depth frames are paired
-    with the colour timestamps (up to 20 ms apart), and Open3D's point-to-plane ICP scores the same (4.6 mm /
-    0.37 deg)."""
+    """35 frames of TUM fr1/xyz against motion capture: measured RPE 4.7 mm / 0.40 deg per frame (RMS; median 2.7 mm
+    / 0.32 deg) against 11.9 mm / 0.62 deg for a camera that stands still; end-point drift 27 mm over 0.39 m. The
+    floor is the data's: depth frames are paired with colour timestamps up to 20 ms apart (the first pair alone is
+    15 mm off), and Open3D's point-to-plane ICP scores the same (4.6 mm / 0.37 deg); against ground truth
+    interpolated 20 ms earlier its rotation error halves."""
     gt, est, results = _real_run(TUM, 4, Odometry(**TUM_SETTINGS))
     assert all(r.ok for r in results)
     t, r, t0, r0 = _rpe(gt, est)
@@ -313,16 +316,17 @@ def test_tum_fr1_xyz_relative_pose_error():
     assert t < 0.5 * t0, f"RPE {1000 * t:.2f} mm vs standing still {1000 * t0:.2f} mm"
     assert r < 0.7 * r0, f"RPE {r:.3f} deg vs standing still {r0:.3f} deg"
     dist, err, _ = _drift(gt, est)
-    assert err < 0.08 * dist  # 26 mm over 0.39 m measured
+    assert err < 0.08 * dist  # 27 mm over 0.39 m measured
 
 
 @pytest.mark.skipif(not SLAMBOOK.is_dir(), reason=f"real data not available ({SLAMBOOK})")
 def test_slambook_large_motion_needs_the_feature_guess():
-    """Five frames 0.2-0.7 m and up to 25 degrees apart. Constant velocity fails (every ICP is refused and the pose
-    kept: errors as large as the motion); with the ORB + PnP guess every frame registers, errors 2-8 cm / 0.3-1.8
-    degrees (measured 48, 38, 79, 23 mm)."""
-    cv_gt, cv_est, cv_results = _real_run(SLAMBOOK, 4, Odometry(**TUM_SETTINGS))
-    assert sum(not r.ok for r in cv_results[1:]) >= 3
+    """Five frames 0.2-0.7 m and up to 25 degrees apart. From the constant-velocity guess the ICP lands in wrong
+    minima or is refused: relative errors as large as the motion (0.23-0.73 m measured). With the ORB + PnP guess
+    every frame registers, errors 2-8 cm / 0.3-1.8 degrees (measured 47, 21, 74, 23 mm; 1.1, 0.6, 1.7, 0.3 deg)."""
+    cv_gt, cv_est, _ = _real_run(SLAMBOOK, 4, Odometry(**TUM_SETTINGS))
+    t, _, _, _ = _rpe(cv_gt, cv_est)
+    assert t > 0.2
     from fruittrack.io import Sequence
 
     seq_cam = Sequence(SLAMBOOK).camera

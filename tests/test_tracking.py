@@ -104,3 +104,27 @@ def test_adaptive_gate_tukey_fence_with_floor():
     assert adaptive_gate(d[:5], 0.2345, 10) == 0.2345  # too few pairs to judge
     assert adaptive_gate(d * 0.01, 0.2345, 10, floor=0.07) == 0.07
     assert adaptive_gate(d * 10, 0.2345, 10) == 0.2345
+
+
+def test_ripeness_hue_and_one_way_ripening_refuses_green_successor():
+    from fruittrack.tracking import ripeness_hue_deg
+
+    assert ripeness_hue_deg([0, 200, 0]) == pytest.approx(120)
+    assert ripeness_hue_deg([220, 220, 0]) == pytest.approx(60)
+    assert ripeness_hue_deg([220, 0, 0]) == pytest.approx(0)
+    assert ripeness_hue_deg([220, 0, 20]) < 0  # purplish red continues below 0
+    ref_ids, ref_c = np.array([1]), np.array([[0.0, 0, 0]])
+    red, green = np.array([[200.0, 20, 20]]), np.array([[40.0, 160, 40]])
+    for cur_color, expect in ((red, "matched"), (green, "new")):
+        a = InterSessionAssociator(ref_ids, ref_c, 0.2345, 0.07, ref_hue_deg=np.array([ripeness_hue_deg(red[0])]))
+        o = obs(0, [[0.05, 0, 0]])
+        o.colors_rgb = cur_color
+        a.step(o)
+        res = a.finish()
+        assert list(res.status.values()) == [expect]
+    # a green reference fruit may ripen to red
+    a = InterSessionAssociator(ref_ids, ref_c, 0.2345, 0.07, ref_hue_deg=np.array([ripeness_hue_deg(green[0])]))
+    o = obs(0, [[0.05, 0, 0]])
+    o.colors_rgb = red
+    a.step(o)
+    assert list(a.finish().status.values()) == ["matched"]

@@ -10,7 +10,8 @@ Two rules, selected by ``association.final_assignment``:
   whole tracks are assigned one-to-one to reference fruits by minimum total centroid distance within the wide gate
   (Kuhn's Hungarian method), so no reference id can end up on two fruits; fragments of one fruit (never seen in the
   same frame, centroids within the intra-session gate) share an id. With ``adaptive_gate`` the wide gate is then
-  narrowed to the displacements this pair of sessions actually shows (see :func:`adaptive_gate`).
+  narrowed to the displacements this pair of sessions actually shows (see :func:`adaptive_gate`), and pairs
+  whose colour went back from ripe towards green are refused (fruits ripen one way).
 """
 
 from __future__ import annotations
@@ -77,7 +78,8 @@ class InterSessionAssociator:
 
     def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, ref_gate_m: float, gate_m: float,
                  update: str = "overwrite", final_assignment: str = "hungarian", merge: bool = True,
-                 adaptive: bool = True, adaptive_min_pairs: int = 10):
+                 adaptive: bool = False, adaptive_min_pairs: int = 10, ref_hue_deg: np.ndarray | None = None,
+                 max_hue_regress_deg: float = 30.0):
         if final_assignment not in ("hungarian", "greedy"):
             raise ValueError(f"unknown final assignment {final_assignment!r}")
         self.ref_ids = np.asarray(ref_ids, np.int64)
@@ -87,6 +89,8 @@ class InterSessionAssociator:
         self.merge = merge
         self.adaptive, self.adaptive_min_pairs = adaptive, adaptive_min_pairs
         self.gate_used_m = ref_gate_m
+        self.ref_hue_deg = None if ref_hue_deg is None else np.asarray(ref_hue_deg, np.float64)
+        self.max_hue_regress_deg = max_hue_regress_deg
         self.first_new_id = int(self.ref_ids.max()) + 1 if len(self.ref_ids) else 1
         if self.mode == "hungarian":
             self.session = Centers3DTracker(gate_m, update)
@@ -103,27 +107,16 @@ class InterSessionAssociator:
         return self._step_greedy(obs)
 
     def _step_greedy(self, obs: FrameObservations) -> np.ndarray:
-        ids = np.zeros(len(obs), np.int64)
         pairs = greedy_one_to_one(pairwise_distances(obs.centroids_world, self._ref_db), self.ref_gate_m)
         for r, c in pairs:
-            rid = int(self.ref_ids[c])
-            self._ref_db[c] = obs.centroids_world[r]
-            args = (obs.frame_index, obs.centroids_world[r], obs.diameters_m[r], not obs.touches_border[r])
-            self._ref_book.observe(rid, *args)
-            ids[r] = rid
+            self._ref_db[c] = obs.centroids_world[r]  # the matched centre is overwritten (reference rule)
+        ids = self._ref_book.record(obs, {r: int(self.ref_ids[c]) for r, c in pairs}, only=[r for r, _ in pairs])
         rest = np.array(sorted(set(range(len(obs))) - {r for r, _ in pairs}), dtype=np.int64)
         new_ids = self._new.ids()
         pairs2 = greedy_one_to_one(pairwise_distances(obs.centroids_world[rest], self._new.centroids(new_ids)),
                                    self.gate_m)
         matched = {int(rest[r]): int(new_ids[c]) for r, c in pairs2}
-        for k in rest:
-            args = (obs.frame_index, obs.centroids_world[k], obs.diameters_m[k], not obs.touches_border[k])
-            if int(k) in matched:
-                ids[k] = matched[int(k)]
-                self._new.observe(ids[k], *args)
-            else:
-                ids[k] = self._new.new(*args)
-        return ids
+        return ids + self._new.record(obs, matched, only=[int(k) for k in rest])
 
     # ------------------------------------------------------------------ end of session
 
@@ -136,6 +129,11 @@ class InterSessionAssociator:
         tracks = list(self.session.book.tracks.values())
         cents = np.array([t.robust_centroid() for t in tracks]).reshape(-1, 3)
         dist = pairwise_distances(cents, self.ref_centroids)
+        if self.ref_hue_deg is not None and len(self.ref_hue_deg) == len(self.ref_ids):
+            # ripening is one-way: refuse pairs whose colour went back towards green (NaN hue: no opinion)
+            hue = np.array([t.hue_deg() for t in tracks])
+            regress = hue[:, None] - self.ref_hue_deg[None, :]
+            dist = np.where(regress > self.max_hue_regress_deg, np.inf, dist)
         pairs = hungarian_gated(dist, self.ref_gate_m)
         if self.adaptive and pairs:
             self.gate_used_m = adaptive_gate(np.array([dist[r, c] for r, c in pairs]), self.ref_gate_m,
@@ -222,22 +220,15 @@ class Inter2DAssociator:
         return greedy_one_to_one(1.0 - box_iou(a, b), 1.0 - self.min_iou)
 
     def step(self, obs: FrameObservations) -> np.ndarray:
-        ids = np.zeros(len(obs), np.int64)
         j = self.ref.nearest(obs.T_world_from_base)
-        for r, c in self._pairs(obs.boxes_xyxy, self.ref.boxes[j]):
-            ids[r] = self.ref.ids[j][c]
-        rest = np.flatnonzero(ids == 0)
-        taken = set(ids[ids > 0].tolist())
+        matched = {r: int(self.ref.ids[j][c]) for r, c in self._pairs(obs.boxes_xyxy, self.ref.boxes[j])}
+        rest = [k for k in range(len(obs)) if k not in matched]
+        taken = set(matched.values())
         for r, c in self._pairs(obs.boxes_xyxy[rest], self._prev_boxes):
             if int(self._prev_ids[c]) not in taken:
-                ids[rest[r]] = self._prev_ids[c]
+                matched[rest[r]] = int(self._prev_ids[c])
                 taken.add(int(self._prev_ids[c]))
-        for k in range(len(obs)):
-            args = (obs.frame_index, obs.centroids_world[k], obs.diameters_m[k], not obs.touches_border[k])
-            if ids[k] == 0:
-                ids[k] = self.book.new(*args)
-            else:
-                self.book.observe(int(ids[k]), *args)
+        ids = self.book.record(obs, matched)
         self._prev_boxes, self._prev_ids = obs.boxes_xyxy.copy(), ids.copy()
         return ids
 

@@ -124,10 +124,11 @@ class OdometryConfig:
     max_points_per_voxel: int = 5
     # Reference: local_map_size = 3 * depth_max.
     local_map_radius_m: float = 3.0
-    # KISS-ICP adaptive threshold sigma (correspondences up to 3 sigma, kernel sigma / 3). The reference's values
-    # (initial 2.0 m, min_motion 0.01 m) are LiDAR-scale: at glasshouse speed almost no model error exceeds 1 cm,
-    # so sigma stays ~2 m and nothing is ever rejected. Scaled to a 1 m depth range instead:
-    initial_threshold_m: float = 0.1
+    # KISS-ICP adaptive threshold sigma (correspondences up to 3 sigma, robust kernel of scale sigma). The
+    # reference's values (initial 2.0 m, min_motion 0.01 m) are LiDAR-scale: at glasshouse speed almost no model
+    # error exceeds 1 cm, so sigma stays ~2 m and nothing is ever rejected. Scaled to a 1 m depth range instead (the
+    # initial value is the uncertainty of the first guesses: the first motion, the start offset of a later session):
+    initial_threshold_m: float = 0.05
     min_motion_m: float = 0.001
     max_iterations: int = 500
     convergence_eps: float = 1.0e-4
@@ -197,11 +198,17 @@ class AssociationConfig:
     ref_gate_m: float = 0.2345
     # hungarian: one-to-one assignment of whole tracks at the end of the session; greedy: the paper's per-frame rule.
     final_assignment: Literal["hungarian", "greedy"] = "hungarian"
-    # Narrow the gate to what this pair of sessions shows: after a first assignment, pairs farther than
-    # Q3 + 3 IQR of the matched displacements (Tukey's far-out fence) are refused, so a fruit that appeared near
-    # a harvested one does not inherit its id. Needs at least adaptive_min_pairs matches.
-    adaptive_gate: bool = True
+    # Optionally narrow the gate to what this pair of sessions shows: after a first assignment, pairs farther
+    # than Q3 + 3 IQR of the matched displacements (Tukey's far-out fence) are refused, so a fruit that appeared
+    # near a harvested one does not inherit its id. Off by default: it also cuts true far movers, and the
+    # ripening order below separates new from harvested fruits without that cost. Needs adaptive_min_pairs.
+    adaptive_gate: bool = False
     adaptive_min_pairs: int = 10
+    # Fruits ripen (green -> yellow/orange -> red) and never turn back: a pair whose current colour is greener
+    # than the reference colour by more than this many degrees of hue is refused (e.g. a young green fruit
+    # beside the place of a harvested red one). Lighting moves hue by a few degrees; off for colourless data.
+    ripening_order: bool = True
+    max_hue_regress_deg: float = 30.0
 
 
 @dataclass

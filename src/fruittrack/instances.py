@@ -24,11 +24,12 @@ from .tracking import FrameObservations
 
 def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_world_from_base: np.ndarray,
                       T_base_from_cam: np.ndarray, frame_index: int, depth_min_m: float, depth_max_m: float,
-                      centroid: str = "surface", border_px: int = 2) -> tuple[FrameObservations, np.ndarray]:
+                      centroid: str = "surface", rgb: np.ndarray | None = None,
+                      border_px: int = 2) -> tuple[FrameObservations, np.ndarray]:
     """Detections of one frame -> (observations of the kept instances, indices of the kept detections)."""
     h, w = depth_m.shape
     T_world_from_cam = T_world_from_base @ T_base_from_cam
-    keep, cents, diams, border = [], [], [], []
+    keep, cents, diams, border, colors = [], [], [], [], []
     f = 0.5 * (K[0, 0] + K[1, 1])
     for k in range(len(det)):
         m = det.masks[k]
@@ -53,6 +54,8 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
         keep.append(k)
         cents.append(transform(T_world_from_cam, p_cam[None])[0])
         diams.append(diam)
+        if rgb is not None:
+            colors.append(rgb[m].mean(axis=0))
         border.append(x1 <= border_px or y1 <= border_px or x2 >= w - border_px or y2 >= h - border_px)
     keep_idx = np.array(keep, dtype=np.int64)
     obs = FrameObservations(
@@ -63,6 +66,7 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
         np.array(diams, dtype=np.float64),
         np.array(border, dtype=bool),
         T_world_from_base,
+        np.array(colors, dtype=np.float64).reshape(-1, 3) if rgb is not None else None,
     )
     return obs, keep_idx
 

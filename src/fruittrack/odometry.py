@@ -21,10 +21,10 @@ Where this departs from the reference, and why (measured on the simulated glassh
 noise on; drift = end-point error over 2 m travelled):
 
 * Residual: point-to-plane by default (``residual``; point-to-point is one setting away). Point-to-point against a
-  map sampled like the frame snaps the sampling grids together; drift 6.2 % of the distance, point-to-plane 0.3 %.
+  map sampled like the frame snaps the sampling grids together; drift 6.7 % of the distance, point-to-plane 0.3 %.
 * Threshold scale: the reference's ``initial_threshold 2.0 m`` / ``min_motion_th 0.01 m`` are LiDAR values. At
   ~1.3 cm per frame almost no model error exceeds 1 cm, so ``sigma`` stays near 2 m, every point of the frame is a
-  correspondence and the kernel rejects nothing. Defaults here 0.1 m / 1 mm (the config says so).
+  correspondence and the kernel rejects nothing. Defaults here 0.05 m / 1 mm (the config says why).
 * Kernel: dimensionally consistent Geman-McClure (``kernel``); the reference's form has a scale of
   ``sqrt(sigma / 3)``.
 * Rotations are re-orthonormalised after every product: without it the rigidity error of ``last_delta`` doubles each
@@ -38,13 +38,17 @@ Speed (2 cores, numpy + scipy only):
   ``rebuild_fraction`` of it, plus a small tree of those recent points rebuilt each frame, plus one of the static
   points. All are queried, so the search is exact over the current map: no lag.
 * Correspondences are cached across ICP iterations: each source point keeps its ``k`` nearest candidates per tree
-  and the bound ``D`` beyond which no other map point lies. A point that moved by ``delta`` keeps its nearest
-  candidate while ``delta`` is below half the gap to the second one; otherwise the nearest cached candidate is still
-  exact while it is closer than ``D - delta``; only the rest are queried again (about 5 % of the points per frame).
-  Results equal a full nearest-neighbour search in every iteration (checked by a test with ``_check_nn``).
+  and the bound ``D`` beyond which no other map point lies. A point keeps its nearest candidate while it has moved
+  less than half the gap to the next one (a cached candidate, or the bound); otherwise the cached candidates are
+  re-ranked, and only points that moved so far that the cache can no longer be trusted are queried again (well
+  under 1 % of the points per frame). With ``nn_tolerance_m = 0`` the result equals a full nearest-neighbour search
+  in every iteration (a test checks it against brute force). The default tolerance, 0.2 map voxels (2 mm), keeps a
+  neighbour that is at most that much farther than the nearest: near-ties no longer flip back and forth, which also
+  stops Gauss-Newton from creeping (3.6 instead of 6.9 iterations per frame, 25 % less time, drift unchanged).
 * The Gauss-Newton system comes from one (4n x 7) matrix product of stacked weighted Jacobian rows; normals from
-  one KD-tree query and closed-form 3x3 eigenvectors. Everything is single-threaded by default and fixed-order, so
-  the same input gives the same poses bit for bit.
+  one KD-tree query per frame and closed-form 3x3 eigenvectors. Tree queries are independent per point and all
+  reductions have a fixed order (numpy sums; BLAS for a given thread count), so the same input gives the same poses
+  bit for bit.
 """
 
 from __future__ import annotations
@@ -369,15 +373,21 @@ class VoxelStore:
 
 
 class _Tree:
-    """A cKDTree over a snapshot of points (with normals), padded with a far sentinel at index n (cKDTree's
-    "missing" index)."""
+    """A cKDTree over a snapshot of points, with their normals alongside (one (n+1, 6) array, so a candidate costs one
+    gather), padded with a far sentinel at index n (cKDTree's "missing" index)."""
 
     def __init__(self, pts: np.ndarray, normals: np.ndarray, serials: np.ndarray | None):
         self.n = len(pts)
-        self.pts = np.vstack([pts, np.full((1, 3), _FAR)])
-        self.normals = np.vstack([normals, np.zeros((1, 3))])
+        self.data = np.zeros((self.n + 1, 6))
+        self.data[: self.n, :3] = pts
+        self.data[: self.n, 3:] = normals
+        self.data[self.n, :3] = _FAR
         self.serials = None if serials is None else np.append(serials, -1)
-        self.tree = cKDTree(self.pts[: self.n], leafsize=16, balanced_tree=False, compact_nodes=False)
+        self.tree = cKDTree(pts, leafsize=16, balanced_tree=False, compact_nodes=False)
+
+    @property
+    def pts(self) -> np.ndarray:
+        return self.data[:, :3]
 
 
 # --------------------------------------------------------------------------------------------- result
@@ -431,11 +441,13 @@ class Odometry:
     * ``map_frame_voxel_size_m``: the frame is downsampled at this size before it enters the map (default half a
       map voxel, as KISS-ICP; the ICP source is ``frame_voxel_size_m``).
     * ``knn``, ``rebuild_fraction``, ``workers``: search-structure tuning (candidates per tree, when the big tree is
-      rebuilt, cKDTree query threads).
+      rebuilt, cKDTree query threads; more threads did not pay on 2 shared cores).
+    * ``nn_tolerance_m``: a correspondence may be this much farther than the exact nearest map point (default 0.2
+      map voxels; 0 = exact).
     """
 
     def __init__(self, voxel_size_m: float = 0.01, frame_voxel_size_m: float = 0.015, max_points_per_voxel: int = 5,
-                 local_map_radius_m: float = 3.0, initial_threshold_m: float = 0.1, min_motion_m: float = 0.001,
+                 local_map_radius_m: float = 3.0, initial_threshold_m: float = 0.05, min_motion_m: float = 0.001,
                  max_range_m: float = 1.0, max_iterations: int = 500, convergence_eps: float = 1e-4,
                  max_correction_m: float = 0.25, max_correction_deg: float = 15.0, min_points: int = 50,
                  min_fitness: float = 0.1, T_world_from_base_init: np.ndarray | None = None, *,
@@ -443,7 +455,8 @@ class Odometry:
                  normal_radius_m: float | None = None, normal_support_voxel_m: float | None = None,
                  kernel: str = "geman_mcclure", kernel_factor: float = 1.0, inlier_factor: float = 3.0,
                  integrate_failed: bool = False, map_frame_voxel_size_m: float | None = None, knn: int = 5,
-                 rebuild_fraction: float = 0.2, workers: int = 1, max_consecutive_failures: int = 5):
+                 rebuild_fraction: float = 0.2, workers: int = 1, max_consecutive_failures: int = 5,
+                 nn_tolerance_m: float | None = None):
         for name, value in (("voxel_size_m", voxel_size_m), ("frame_voxel_size_m", frame_voxel_size_m),
                             ("local_map_radius_m", local_map_radius_m), ("initial_threshold_m", initial_threshold_m),
                             ("max_range_m", max_range_m), ("convergence_eps", convergence_eps),
@@ -489,6 +502,7 @@ class Odometry:
         if not self.map_frame_voxel_size_m > 0:
             raise ConfigError("map_frame_voxel_size_m must be positive")
         self.knn = int(knn)
+        self.nn_tolerance_m = 0.2 * self.voxel_size_m if nn_tolerance_m is None else float(nn_tolerance_m)
         self.knn_recent = int(knn)
         self.rebuild_fraction = float(rebuild_fraction)
         self.workers = int(workers)
@@ -725,7 +739,7 @@ class Odometry:
         t0 = time.perf_counter()
         center = self.last_pose[:3, 3]
         r2 = self.local_map_radius_m ** 2
-        cands, norms = [], []
+        parts = []
         D = np.full(len(Q), ub)
         for tr in trees:
             k_req = self.knn_recent if tr is self._recent else self.knn
@@ -735,21 +749,19 @@ class Odometry:
                 d, i = d[:, None], i[:, None]
             if k == k_req:  # else the tree returned all its points within ub: nothing of it is left beyond D = ub
                 np.minimum(D, d[:, -1], out=D)
-            c = tr.pts[i]
+            c = tr.data[i]  # (m, k, 6): point and normal
             if tr.serials is None:  # static points: those within the radius of the current position
-                e = c - center
+                e = c[:, :, :3] - center
                 dead = np.einsum("ijk,ijk->ij", e, e) >= r2
             else:  # session points: those of voxels still in the local map
                 dead = ~self.local_map.alive[tr.serials[i]]
-            c[dead] = _FAR
-            cands.append(c)
-            norms.append(tr.normals[i])
+            c[dead, :3] = _FAR
+            parts.append(c)
         self.stats["queries"] += 1
         self.stats["queried_points"] += len(Q)
         self.stats["t_query"] += time.perf_counter() - t0
-        if len(trees) == 1:
-            return cands[0], norms[0], D
-        return np.concatenate(cands, axis=1), np.concatenate(norms, axis=1), D
+        c = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+        return c[:, :, :3], c[:, :, 3:], D
 
     _check_nn = False  # testing aid: verify every iteration's correspondences by brute force
 
@@ -765,8 +777,9 @@ class Odometry:
             pts.append(x[keep])
         d, _ = cKDTree(np.vstack(pts)).query(P, k=1)
         inside = (d < tau) | (best < tau)
-        if not np.allclose(d[inside], best[inside], rtol=0, atol=1e-9):
-            raise AssertionError("cached nearest neighbours differ from a brute-force search")
+        if (best[inside] < d[inside] - 1e-9).any() or (best[inside] > d[inside] + self.nn_tolerance_m + 1e-9).any():
+            raise AssertionError("cached nearest neighbours differ from a brute-force search by more than "
+                                 f"nn_tolerance_m = {self.nn_tolerance_m} m")
 
     @staticmethod
     def _nearest_and_gap(cand: np.ndarray, q: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -799,9 +812,12 @@ class Odometry:
         Pc = source @ np.ascontiguousarray(R.T) + t  # source in world, relative to c
         cand, candn, D = self._candidates(trees, Pc + c, ub)
         cand -= c
-        q0 = Pc.copy()
+        q0 = Pc.copy()  # where each point's candidates were queried
+        qref = Pc.copy()  # where its nearest candidate was last established
         j1, gap = self._nearest_and_gap(cand, q0, D)
-        q1, n1 = cand[ar, j1], candn[ar, j1]  # the nearest candidate of every point, while it stays the nearest
+        tol = 0.5 * self.nn_tolerance_m
+        gap2 = np.where(gap >= 0, (gap + tol) ** 2, -1.0)
+        q1, n1 = cand[ar, j1], candn[ar, j1]  # the nearest candidate of every point (and its normal)
         k2 = kernel * kernel
         planes = self.residual == "point_to_plane"
         gm = self.kernel == "geman_mcclure"
@@ -813,31 +829,38 @@ class Odometry:
         for it in range(1, self.max_iterations + 1):
             if it > 1:
                 Pc = source @ np.ascontiguousarray(R.T) + t
-            # exact nearest neighbours: the cached nearest candidate stays the nearest map point while the point has
-            # moved less than half the gap to the second candidate; otherwise look among the cached candidates,
-            # and query the trees again when even the cached set can no longer be trusted.
-            mv = Pc - q0
-            delta = np.sqrt(np.einsum("ij,ij->i", mv, mv))
-            slow = np.flatnonzero(~(delta <= gap))
-            qn, nn = q1, n1
+            # exact nearest neighbours: the nearest candidate found at ``qref`` stays the nearest map point while the
+            # point has moved from there by less than half the gap to the next one (cached or, beyond the bound,
+            # not); otherwise re-rank the cached candidates, and query the trees again when even the cached set can
+            # no longer be trusted (the point moved too far from where it was queried, ``q0``).
+            mv = Pc - qref
+            slow = np.flatnonzero(~(np.einsum("ij,ij->i", mv, mv) <= gap2))
             if len(slow):
-                diff = cand[slow] - Pc[slow, None, :]
+                P_s = Pc[slow]
+                diff = cand[slow] - P_s[:, None, :]
                 d2 = np.einsum("ijk,ijk->ij", diff, diff)
+                two = np.partition(d2, 1, axis=1)[:, :2] if d2.shape[1] > 1 else np.hstack([d2, d2 + np.inf])
                 js = np.argmin(d2, axis=1)
-                bs = np.sqrt(d2[np.arange(len(slow)), js])
-                L = D[slow] - delta[slow]
-                need = (bs > L) & (L < tau)
+                b1, b2 = np.sqrt(two[:, 0]), np.sqrt(two[:, 1])
+                m0 = P_s - q0[slow]
+                L = D[slow] - np.sqrt(np.einsum("ij,ij->i", m0, m0))  # no uncached map point is nearer than L
+                need = (b1 > L) & (L < tau)
+                with np.errstate(invalid="ignore"):
+                    g = 0.5 * (np.minimum(b2, L) - b1)
+                g[need | ~np.isfinite(g)] = -1.0
+                j1[slow], qref[slow] = js, P_s
+                gap2[slow] = np.where(g >= 0, (g + tol) ** 2, -1.0)
+                q1[slow], n1[slow] = cand[slow, js], candn[slow, js]
                 if need.any():
                     nd = slow[need]
                     c2, n2, D2 = self._candidates(trees, Pc[nd] + c, ub)
                     c2 -= c
-                    cand[nd], candn[nd], D[nd], q0[nd] = c2, n2, D2, Pc[nd]
+                    cand[nd], candn[nd], D[nd], q0[nd], qref[nd] = c2, n2, D2, Pc[nd], Pc[nd]
                     jn, gn = self._nearest_and_gap(c2, Pc[nd], D2)
-                    j1[nd], gap[nd] = jn, gn
-                    q1[nd], n1[nd] = c2[np.arange(len(nd)), jn], n2[np.arange(len(nd)), jn]
-                    js[need] = jn
-                qn, nn = q1.copy(), n1.copy()
-                qn[slow], nn[slow] = cand[slow, js], candn[slow, js]
+                    ar_n = np.arange(len(nd))
+                    j1[nd], gap2[nd] = jn, np.where(gn >= 0, (gn + tol) ** 2, -1.0)
+                    q1[nd], n1[nd] = c2[ar_n, jn], n2[ar_n, jn]
+            qn, nn = q1, n1
             r = Pc - qn
             r2 = np.einsum("ij,ij->i", r, r)
             if self._check_nn:  # testing aid: compare with a brute-force search over the live map

@@ -33,11 +33,12 @@ class FruitTable:
     first_frame: np.ndarray  # (M,)
     last_frame: np.ndarray  # (M,)
     diameter_m: np.ndarray  # (M,)
+    hue_deg: np.ndarray | None = None  # (M,) ripeness hue (tracking.ripeness_hue_deg), kept in map.npz
 
     @staticmethod
     def empty() -> "FruitTable":
         z = np.zeros(0, np.int64)
-        return FruitTable(z.copy(), np.zeros((0, 3)), z.copy(), z.copy(), z.copy(), np.zeros(0))
+        return FruitTable(z.copy(), np.zeros((0, 3)), z.copy(), z.copy(), z.copy(), np.zeros(0), np.zeros(0))
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -123,6 +124,7 @@ def write_map_products(folder: Path, products: MapProducts) -> None:
         stems=np.array(p.stems, dtype=str),
         fruit_ids=p.fruits.ids.astype(np.int32),
         fruit_centroids=p.fruits.centroids.astype(np.float64),
+        fruit_hue_deg=(np.full(len(p.fruits), np.nan) if p.fruits.hue_deg is None else p.fruits.hue_deg),
         **p.extra,
     )
     (folder / "poses.txt").write_text(format_kitti_poses(p.poses))
@@ -163,5 +165,8 @@ def read_map_output(folder: str | Path) -> MapOutput:
     except (OSError, ValueError, KeyError) as e:
         raise InputError(npz_path, f"expected map.npz with points, colors, labels, poses ({e})") from None
     fruits = read_fruits_csv(folder / "fruits.csv")
+    hue = data.get("fruit_hue_deg")
+    if hue is not None and len(hue) == len(fruits) and np.array_equal(data.get("fruit_ids"), fruits.ids):
+        fruits.hue_deg = hue.astype(np.float64)
     stems = [str(s) for s in data.get("stems", np.array([], str))]
     return MapOutput(folder, points.astype(np.float64), colors, labels.astype(np.int64), poses, stems, fruits, data)

@@ -20,6 +20,7 @@ from .geometry import depth_to_points, invert, transform
 from .instances import observe_instances, paint_labels
 from .io import Sequence, atomic_output_dir, read_label_png, write_label_png
 from .mapping import VoxelLabelMap
+from .tracking import ripeness_hue_deg
 from .outputs import FruitTable, MapProducts, read_map_output, write_map_products
 
 log = logging.getLogger(__name__)
@@ -188,7 +189,7 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
             on_first_frame(transform(T, pts_base))
         with timer("tracking"):
             obs, keep = observe_instances(det, frame.depth_m, cam.K, T, cam.T_base_from_cam, i, d.depth_min_m,
-                                          d.depth_max_m, cfg.tracking.centroid)
+                                          d.depth_max_m, cfg.tracking.centroid, frame.rgb)
             ids = tracker.step(obs)
             labels_img = paint_labels(obs.masks, ids, det.scores[keep], frame.depth_m.shape)
         with timer("mapping"):
@@ -226,9 +227,11 @@ def _fruit_table(groups: dict) -> FruitTable:
     ids = sorted(groups)
     if not ids:
         return FruitTable.empty()
-    rows = []
+    rows, hues = [], []
     for fid in ids:
         tracks = groups[fid]
+        cols = [c for t in tracks for c in t.colors]
+        hues.append(ripeness_hue_deg(np.median(np.asarray(cols), axis=0)) if cols else float("nan"))
         obs = np.concatenate([np.asarray(t.observations) for t in tracks])
         diam = np.concatenate([np.asarray(t.diameters) for t in tracks])
         full = np.concatenate([np.asarray(t.complete_view) for t in tracks])
@@ -237,7 +240,8 @@ def _fruit_table(groups: dict) -> FruitTable:
                      max(t.last_frame for t in tracks), float(np.median(diam[ok])) if ok.any() else float("nan")))
     return FruitTable(np.array([r[0] for r in rows], np.int64), np.array([r[1] for r in rows]),
                       np.array([r[2] for r in rows], np.int64), np.array([r[3] for r in rows], np.int64),
-                      np.array([r[4] for r in rows], np.int64), np.array([r[5] for r in rows]))
+                      np.array([r[4] for r in rows], np.int64), np.array([r[5] for r in rows]),
+                      np.array(hues, dtype=np.float64))
 
 
 def _open_sequence(path: Path, cfg: Config) -> Sequence:
@@ -352,7 +356,8 @@ def make_associator(cfg: Config, ref):
     if t.method == "centers3d":
         a = cfg.association
         return InterSessionAssociator(ref.fruits.ids, ref.fruits.centroids, a.ref_gate_m, t.gate_m, t.update,
-                                      a.final_assignment, t.merge_fragments, a.adaptive_gate, a.adaptive_min_pairs)
+                                      a.final_assignment, t.merge_fragments, a.adaptive_gate, a.adaptive_min_pairs,
+                                      ref.fruits.hue_deg if a.ripening_order else None, a.max_hue_regress_deg)
     frames = read_reference_frames(ref.root, ref.poses, ref.stems)
     return Inter2DAssociator(t.method, frames, ref.fruits.ids, t.gate_px, t.min_iou, t.update)
 

@@ -26,9 +26,26 @@ class FrameObservations:
     diameters_m: np.ndarray  # (K,) size estimate per detection, nan if unknown
     touches_border: np.ndarray  # (K,) bool: box touches the image border (partial view)
     T_world_from_base: np.ndarray | None = None  # (4,4) pose of the frame
+    colors_rgb: np.ndarray | None = None  # (K,3) mean colour of each mask
 
     def __len__(self) -> int:
         return len(self.centroids_world)
+
+
+def ripeness_hue_deg(rgb: np.ndarray) -> float:
+    """Hue in degrees on the ripening scale of peppers, apples and tomatoes: green 120, yellow 60, orange 30,
+    red 0; purplish reds (hue above 300) continue below 0. Ripening only ever lowers it."""
+    r, g, b = (np.asarray(rgb, dtype=np.float64) / 255.0).reshape(3)
+    mx, mn = max(r, g, b), min(r, g, b)
+    if mx - mn < 1e-6:
+        return float("nan")
+    if mx == r:
+        h = 60.0 * (((g - b) / (mx - mn)) % 6.0)
+    elif mx == g:
+        h = 60.0 * ((b - r) / (mx - mn) + 2.0)
+    else:
+        h = 60.0 * ((r - g) / (mx - mn) + 4.0)
+    return float(h - 360.0 if h > 300.0 else h)
 
 
 def greedy_one_to_one(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
@@ -66,6 +83,7 @@ class Track:
     diameters: list = field(default_factory=list)
     complete_view: list = field(default_factory=list)
     frames: list = field(default_factory=list)
+    colors: list = field(default_factory=list)
     first_frame: int = -1
     last_frame: int = -1
 
@@ -76,6 +94,12 @@ class Track:
     def robust_centroid(self) -> np.ndarray:
         """Median of the observed centroids: the entry point for anything judged after the session."""
         return np.median(np.asarray(self.observations), axis=0)
+
+    def hue_deg(self) -> float:
+        """Ripeness hue of the fruit (see :func:`ripeness_hue_deg`), from the median of its observed colours."""
+        if not self.colors:
+            return float("nan")
+        return ripeness_hue_deg(np.median(np.asarray(self.colors), axis=0))
 
     def diameter(self) -> float:
         d = np.asarray(self.diameters, dtype=np.float64)
@@ -96,14 +120,15 @@ class TrackBook:
         self.tracks: dict[int, Track] = {}
         self.next_id = first_id
 
-    def new(self, frame: int, centroid: np.ndarray, diameter: float, complete: bool) -> int:
+    def new(self, frame: int, centroid: np.ndarray, diameter: float, complete: bool, color=None) -> int:
         tid = self.next_id
         self.next_id += 1
         self.tracks[tid] = Track(tid, np.array(centroid, dtype=np.float64), first_frame=frame)
-        self.observe(tid, frame, centroid, diameter, complete)
+        self.observe(tid, frame, centroid, diameter, complete, color)
         return tid
 
-    def observe(self, tid: int, frame: int, centroid: np.ndarray, diameter: float, complete: bool) -> None:
+    def observe(self, tid: int, frame: int, centroid: np.ndarray, diameter: float, complete: bool,
+                color=None) -> None:
         """Add an observation to fruit ``tid`` (created if it is not in the book yet)."""
         if tid not in self.tracks:
             self.tracks[tid] = Track(tid, np.array(centroid, dtype=np.float64), first_frame=frame)
@@ -118,7 +143,25 @@ class TrackBook:
         t.diameters.append(float(diameter))
         t.complete_view.append(bool(complete))
         t.frames.append(int(frame))
+        if color is not None:
+            t.colors.append(np.asarray(color, dtype=np.float64))
         t.last_frame = frame
+
+    def record(self, obs: "FrameObservations", matched: dict[int, int], only: list | None = None) -> np.ndarray:
+        """Give detection k the id ``matched[k]`` (observed) or a new id, for every k (or those in ``only``).
+
+        Returns the ids (len(obs),), 0 where a detection was not in ``only``.
+        """
+        ids = np.zeros(len(obs), np.int64)
+        for k in range(len(obs)) if only is None else only:
+            args = (obs.frame_index, obs.centroids_world[k], obs.diameters_m[k], not obs.touches_border[k],
+                    None if obs.colors_rgb is None else obs.colors_rgb[k])
+            if k in matched:
+                ids[k] = matched[k]
+                self.observe(matched[k], *args)
+            else:
+                ids[k] = self.new(*args)
+        return ids
 
     def ids(self) -> np.ndarray:
         return np.fromiter(self.tracks.keys(), dtype=np.int64, count=len(self.tracks))
@@ -136,18 +179,9 @@ class Centers3DTracker:
         self.book = TrackBook(update)
 
     def step(self, obs: FrameObservations) -> np.ndarray:
-        ids = np.zeros(len(obs), np.int64)
         db_ids = self.book.ids()
         pairs = greedy_one_to_one(pairwise_distances(obs.centroids_world, self.book.centroids(db_ids)), self.gate_m)
-        matched = {r: int(db_ids[c]) for r, c in pairs}
-        for k in range(len(obs)):
-            args = (obs.frame_index, obs.centroids_world[k], obs.diameters_m[k], not obs.touches_border[k])
-            if k in matched:
-                ids[k] = matched[k]
-                self.book.observe(matched[k], *args)
-            else:
-                ids[k] = self.book.new(*args)
-        return ids
+        return self.book.record(obs, {r: int(db_ids[c]) for r, c in pairs})
 
 
 def box_centers(boxes: np.ndarray) -> np.ndarray:
@@ -188,15 +222,7 @@ class PreviousFrameTracker:
             pairs = greedy_one_to_one(cost, self.gate_px)
         else:
             pairs = greedy_one_to_one(1.0 - box_iou(obs.boxes_xyxy, self._prev_boxes), 1.0 - self.min_iou)
-        matched = {r: int(self._prev_ids[c]) for r, c in pairs}
-        ids = np.zeros(len(obs), np.int64)
-        for k in range(len(obs)):
-            args = (obs.frame_index, obs.centroids_world[k], obs.diameters_m[k], not obs.touches_border[k])
-            if k in matched:
-                ids[k] = matched[k]
-                self.book.observe(matched[k], *args)
-            else:
-                ids[k] = self.book.new(*args)
+        ids = self.book.record(obs, {r: int(self._prev_ids[c]) for r, c in pairs})
         self._prev_boxes, self._prev_ids = obs.boxes_xyxy.copy(), ids.copy()
         return ids
 
