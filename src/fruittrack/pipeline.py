@@ -155,7 +155,10 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
         T_align = T_world_from_base0 @ invert(seq.poses[0])
         odometry = None
     else:
+        from .odometry import make_feature_motion
+
         odometry = _make_odometry(cfg, T_world_from_base0)
+        features = make_feature_motion(cfg, cam)  # None unless odometry.initial_guess is "features"
         if static_points_world is not None and len(static_points_world):
             odometry.add_static_points(static_points_world)
     vmap = VoxelLabelMap(cfg.mapping.voxel_size_m)
@@ -181,7 +184,11 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
             if given:
                 T = T_align @ seq.poses[i]
             else:
-                res = odometry.register_frame(pts_base)
+                guess = None
+                if features is not None:
+                    delta = features.estimate(frame.rgb, frame.depth_m)
+                    guess = None if delta is None or not odometry.poses else odometry.last_pose @ delta
+                res = odometry.register_frame(pts_base, T_guess=guess)
                 T = res.T_world_from_base
                 failures += 0 if res.ok else 1
         poses.append(T)
@@ -326,7 +333,7 @@ def _initial_alignment(ref_points: np.ndarray, seq: Sequence, cfg: Config, ref_T
     tgt = ref_points[stable_mask(ref_points, a.up_axis, a.stable_min_m, a.stable_max_m)]
     res = global_register(src, tgt, voxel_size_m=a.global_voxel_size_m, max_iterations=a.ransac_max_iterations,
                           confidence=a.ransac_confidence, min_fitness=a.min_fitness, max_rmse_m=a.max_rmse_m,
-                          seed=cfg.seed)
+                          seed=cfg.seed, max_ambiguity=a.max_ambiguity)
     log.info("global registration: fitness %.3f, inlier RMSE %.4f m", res.fitness, res.rmse_m)
     return res.T_target_from_source, {"method": "global", "fitness": round(float(res.fitness), 4),
                                       "rmse_m": round(float(res.rmse_m), 5)}
