@@ -252,14 +252,25 @@ def _eval_summary(rep) -> dict:
     return out
 
 
-def _associations(path: Path) -> dict:
-    disp, status = [], {"matched": 0, "new": 0, "missing": 0}
+def _n_observations(fruits_csv: Path) -> dict:
+    with open(fruits_csv, newline="") as f:
+        return {int(r["id"]): int(r["n_observations"]) for r in csv.DictReader(f)}
+
+
+def _associations(path: Path, ref_fruits: Path, cur_fruits: Path, min_obs: int = 3) -> dict:
+    """Matched displacements, all and of fruits observed >= min_obs times in both sessions (the emulator's false
+    positives and stray fragments are one- or two-observation fruits)."""
+    ref_n, cur_n = _n_observations(ref_fruits), _n_observations(cur_fruits)
+    disp, conf, status = [], [], {"matched": 0, "new": 0, "missing": 0}
     with open(path, newline="") as f:
         for r in csv.DictReader(f):
             status[r["status"]] = status.get(r["status"], 0) + 1
             if r["status"] == "matched" and r["displacement_m"]:
                 disp.append(float(r["displacement_m"]))
-    return {"displacement_m": disp, "status": status}
+                fid = int(r["id"])
+                if ref_n.get(fid, 0) >= min_obs and cur_n.get(fid, 0) >= min_obs:
+                    conf.append(float(r["displacement_m"]))
+    return {"displacement_m": disp, "displacement_confirmed_m": conf, "status": status}
 
 
 def task_run(t: dict) -> dict:
@@ -281,7 +292,8 @@ def task_run(t: dict) -> dict:
     result = {"task": {k: v for k, v in t.items()}, "summary": res.summary(), "eval": _eval_summary(rep),
               "wall_s": round(time.perf_counter() - t0, 2)}
     if t["kind"] == "associate":
-        result["associations"] = _associations(out / "associations.csv")
+        result["associations"] = _associations(out / "associations.csv", Path(t["ref_out"]) / "fruits.csv",
+                                               out / "fruits.csv")
     # map runs keep masks/ (the 2D associators read the reference's boxes from it)
     shutil.rmtree(out / "eval" / "mot", ignore_errors=True)
     return result
@@ -698,6 +710,8 @@ def aggregate(R: dict) -> dict:
                 sel = [r for r in assocs if r["task"]["block"] == block and r["task"]["variant"] == v
                        and r["task"]["regime"] == regime]
                 row[f"ours_{block}_{v}_m"] = [d for r in sel for d in r["associations"]["displacement_m"]]
+                row[f"ours_{block}_{v}_confirmed_m"] = [d for r in sel
+                                                        for d in r["associations"].get("displacement_confirmed_m", [])]
         T["table5"].append(row)
 
         base = [r for r in assocs if r["task"]["block"] == "emulator" and r["task"]["variant"] == OURS
@@ -909,16 +923,19 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
           "GT: row-0 fruits present and visible in both sessions, gt_fruits.csv positions mapped into the common "
           "scene frame with gt_T_scene_from_world.txt. Ours: `displacement_m` of the matched fruits in "
           "associations.csv (current centroid in the reference map's frame minus the reference centroid; includes "
-          "centroid and pose errors, and wrong matches). Pooled over seeds; mean ± std [cm] (n).", ""]
+          "centroid and pose errors, and wrong matches; \">= 3 observations\" keeps the fruits seen at least 3 times in "
+          "both sessions, which leaves out the emulator's false positives). Pooled over seeds; mean ± std [cm] "
+          "(n).", ""]
     rows = []
     for r in T["table5"]:
         def cm(xs):
             return f"{100 * mean(xs):.2f} ± {100 * std(xs):.2f} ({len(xs)})" if xs else "-"
         paper = "; ".join(f"{p} {a:.2f} ± {b:.2f}" for p, a, b in PAPER["table5"][r["regime"]])
-        rows.append([r["regime"], cm(r["gt_m"]), cm(r[f"ours_emulator_{OURS}_m"]), cm(r[f"ours_masks_{OURS}_m"]),
+        rows.append([r["regime"], cm(r["gt_m"]), cm(r[f"ours_emulator_{OURS}_m"]),
+                     cm(r.get(f"ours_emulator_{OURS}_confirmed_m")), cm(r[f"ours_masks_{OURS}_m"]),
                      cm(r["ours_emulator_centers3d_paper_m"]), paper])
-    L += md_table(["Regime", "GT [cm]", "Ours, emulator [cm]", "Ours, GT masks [cm]",
-                   "Centers3d paper rule, emulator [cm]", "Paper [cm] (different data)"], rows)
+    L += md_table(["Regime", "GT [cm]", "Ours, emulator [cm]", "Ours, emulator, >= 3 observations [cm]",
+                   "Ours, GT masks [cm]", "Centers3d paper rule, emulator [cm]", "Paper [cm] (different data)"], rows)
     L.append("")
 
     # ---- Table VI
@@ -959,24 +976,28 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
     # ---- memory and scaling
     L += ["## Memory and time against row length", "",
           f"`map` (emulator, Centers3d default) on the first frames of one {S['long_row_m']:g} m session, one fresh "
-          "subprocess per run, one at a time: peak RSS is that run's. Marginal ms/frame is the loop time added by "
-          "the frames beyond the previous length divided by their number: it stays flat when the per-frame cost "
-          "does not grow with the map.", ""]
+          "subprocess per run, one at a time: peak RSS is that run's. Marginal (CPU) ms/frame is the loop time "
+          "(the process's CPU time) added by the frames beyond the previous length divided by their number: it stays "
+          "flat when the per-frame cost does not grow with the map; CPU time is the steadier of the two on a shared "
+          "machine.", ""]
     rows = []
     prev = None
     for r in R["scaling"]:
         sm = r["summary"]
-        marg = "-"
+        marg = marg_cpu = "-"
         if prev is not None:
             dn = sm["frames"] - prev["summary"]["frames"]
-            marg = f"{1000 * (sm['seconds'] - prev['summary']['seconds']) / dn:.1f}" if dn > 0 else "-"
+            if dn > 0:
+                marg = f"{1000 * (sm['seconds'] - prev['summary']['seconds']) / dn:.1f}"
+                if r.get("cpu_s") is not None and prev.get("cpu_s") is not None:
+                    marg_cpu = f"{1000 * (r['cpu_s'] - prev['cpu_s']) / dn:.1f}"
         rows.append([f"{r['row_length_m']:g}", sm["frames"], f"{sm['fps']:.1f}", f"{1000 / sm['fps']:.1f}", marg,
-                     r.get("cpu_ms_per_frame", "-"),
+                     r.get("cpu_ms_per_frame", "-"), marg_cpu,
                      f"{sm['stage_ms'].get('odometry', 0):.1f}", f"{sm['stage_ms'].get('tracking', 0):.1f}",
                      f"{sm['stage_ms'].get('mapping', 0):.1f}", sm["fruits"], r.get("map_points") or "-",
                      f"{r['rss_after_import_mb']:.0f}", f"{r['peak_rss_mb']:.0f}"])
         prev = r
-    L += md_table(["Row [m]", "Frames", "Hz", "ms/frame", "Marginal ms/frame", "CPU ms/frame", "odometry [ms]", "tracking [ms]",
+    L += md_table(["Row [m]", "Frames", "Hz", "ms/frame", "Marginal ms/frame", "CPU ms/frame", "Marginal CPU ms/frame", "odometry [ms]", "tracking [ms]",
                    "mapping [ms]", "Fruits", "Map points", "RSS after import [MB]", "Peak RSS [MB]"], rows)
     L.append("")
     return "\n".join(L) + "\n"
@@ -994,6 +1015,8 @@ def main() -> None:
     ap.add_argument("--no-onnx", action="store_true", help="leave the ONNX YOLO timing out of Table II")
     ap.add_argument("--live-library", action="store_true",
                     help="import src/fruittrack directly instead of a snapshot taken at the start")
+    ap.add_argument("--render", default=None, metavar="JSON",
+                    help="only re-render the markdown (and tables) of an existing results .json")
     ap.add_argument("--_timed", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._timed is not None:
@@ -1003,6 +1026,19 @@ def main() -> None:
     def log(msg):
         print(msg, file=sys.stderr, flush=True)
 
+    if args.render is not None:  # re-render the markdown of a results .json (e.g. after a renderer change)
+        D = json.loads(Path(args.render).read_text())
+        R = {k: D[k] for k in ("info", "runs", "timing", "scaling")}
+        R["gt_displacement"] = D.get("gt_displacement") or {
+            r["regime"]: {"all": r["gt_m"]} for r in D["tables"]["table5"]}
+        T = aggregate(R)
+        C = checks(T)
+        md = render_markdown(R, T, C)
+        Path(args.render).with_suffix(".md").write_text(md)
+        D.update({"checks": C, "tables": T})
+        Path(args.render).write_text(json.dumps(D, indent=1, default=str) + "\n")
+        log(f"re-rendered {Path(args.render).with_suffix('.md')}")
+        return
     lib = None if args.live_library else snapshot_library()
     import fruittrack
 
@@ -1020,7 +1056,8 @@ def main() -> None:
     (RESULTS / f"{name}.md").write_text(md)
     (RESULTS / f"{name}.json").write_text(json.dumps({"info": R["info"], "checks": C, "tables": T,
                                                       "timing": R["timing"], "scaling": R["scaling"],
-                                                      "paper": PAPER, "anchors": ANCHORS, "runs": R["runs"]},
+                                                      "paper": PAPER, "anchors": ANCHORS, "runs": R["runs"],
+                                                      "gt_displacement": R["gt_displacement"]},
                                                      indent=1, default=str) + "\n")
     log(f"wrote {RESULTS / (name + '.md')} and .json in {R['info']['wall_s'] / 60:.1f} min")
     print(md)

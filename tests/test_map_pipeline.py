@@ -101,6 +101,9 @@ def test_cli_end_to_end_and_bad_input(sim_pair, tmp_path, capsys):
 
 
 def test_no_fruit_gives_valid_empty_map(sim_pair, tmp_path, caplog):
+    import logging
+
+    caplog.set_level(logging.WARNING, logger="fruittrack")
     empty_masks = tmp_path / "none"
     empty_masks.mkdir()
     seq = Sequence(sim_pair[0])
