@@ -2,9 +2,11 @@
 
     .venv/bin/python benchmarks/bench_map.py [--frames 300] [--stride 8 4 2] [--onnx MODEL.onnx]
 
-"Excluding segmentation" is the mean time per frame minus the segmentation stage (the ``masks`` segmenter reads
-instance PNGs); "including" adds the ONNX model's stage when --onnx is given (any YOLO-seg export: the timing does
-not depend on what it detects).
+Wall-clock ms/frame and frames/s are over the whole frame loop (reading and segmentation run in a prefetch thread,
+overlapped with the rest). "Without segmentation" is the per-frame CPU time of the method itself (points, odometry,
+tracking, mapping: what the reference's 17 ms/frame measure covers), without image I/O and segmentation; with
+--onnx the ONNX model's stage is included in the wall-clock figure (any YOLO-seg export: its time does not depend on
+what it detects).
 """
 
 from __future__ import annotations
@@ -40,9 +42,8 @@ def main() -> None:
             res = run_map(seq, out, cfg)
             shutil.rmtree(out.parent)
             ms = res.stage_ms
-            loop = {k: v for k, v in ms.items() if k not in ("outputs", "finalize")}
-            total = sum(loop.values())
-            excl = total - ms.get("segmentation", 0.0)
+            total = 1000.0 * res.seconds / max(res.frames, 1)
+            excl = sum(ms.get(k, 0.0) for k in ("points", "odometry", "tracking", "mapping"))
             row = {"segmenter": method, "stride": stride, "frames": res.frames, "fruits": res.fruits,
                    "ms_per_frame": round(total, 2), "ms_per_frame_excluding_segmentation": round(excl, 2),
                    "fps": round(1000 / total, 1), "fps_excluding_segmentation": round(1000 / excl, 1),

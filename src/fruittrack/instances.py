@@ -32,8 +32,11 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
     keep, cents, diams, border, colors = [], [], [], [], []
     f = 0.5 * (K[0, 0] + K[1, 1])
     for k in range(len(det)):
-        m = det.masks[k]
-        d = depth_m[m]
+        sl = mask_window(det.masks[k])
+        if sl is None:
+            continue
+        m = det.masks[k][sl]  # work inside the mask's own bounding window: masks are small, frames are not
+        d = depth_m[sl][m]
         d = d[(d > 0) & np.isfinite(d)]
         if len(d) == 0:
             continue
@@ -44,7 +47,7 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
         u = int(np.clip(np.floor((x1 + x2) / 2), 0, w - 1))
         v = int(np.clip(np.floor((y1 + y2) / 2), 0, h - 1))
         z = float(depth_m[v, u])
-        if not (m[v, u] and depth_min_m < z < depth_max_m):
+        if not (det.masks[k][v, u] and depth_min_m < z < depth_max_m):
             z = float(np.median(d))
         p_cam = backproject(np.array([float(u)]), np.array([float(v)]), np.array([z]), K)[0]
         side = float(np.sqrt(max(x2 - x1, 0) * max(y2 - y1, 0)))
@@ -55,7 +58,7 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
         cents.append(transform(T_world_from_cam, p_cam[None])[0])
         diams.append(diam)
         if rgb is not None:
-            colors.append(rgb[m].mean(axis=0))
+            colors.append(rgb[sl][m].mean(axis=0))
         border.append(x1 <= border_px or y1 <= border_px or x2 >= w - border_px or y2 >= h - border_px)
     keep_idx = np.array(keep, dtype=np.int64)
     obs = FrameObservations(
@@ -71,10 +74,21 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
     return obs, keep_idx
 
 
+def mask_window(mask: np.ndarray) -> tuple[slice, slice] | None:
+    """The bounding window (rows, cols) of a binary mask (H,W), or None when it is empty."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if len(rows) == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+
+
 def paint_labels(masks: np.ndarray, ids: np.ndarray, scores: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
     """Instance-id image (H,W) int64: where masks overlap, the more confident detection wins."""
     out = np.zeros(shape, np.int64)
     order = np.argsort(scores, kind="stable") if scores is not None and len(scores) else range(len(ids))
     for k in order:
-        out[masks[k]] = ids[k]
+        sl = mask_window(masks[k])
+        if sl is not None:
+            out[sl][masks[k][sl]] = ids[k]
     return out
