@@ -131,3 +131,24 @@ def test_real_orchard_frame_fruits_and_ball_sizes(tmp_path):
     ball60, ball120 = diam[votes[18].most_common(1)[0][0]], diam[votes[19].most_common(1)[0][0]]
     assert abs(ball60 - 0.060) < 0.15 * 0.060, ball60
     assert abs(ball120 - 0.120) < 0.15 * 0.120, ball120
+
+
+MODEL = DATA.parent / "models" / "apple_yolov8n_seg.onnx"
+
+
+@pytest.mark.skipif(not MODEL.is_file() or not (DATA / "grap_orchard").is_dir(),
+                    reason="../shared/models/apple_yolov8n_seg.onnx or ../shared/data/grap_orchard is absent")
+def test_onnx_segmenter_end_to_end_on_orchard_and_simulated(sim_pair, tmp_path, capsys):
+    out = tmp_path / "onnx_orchard"
+    assert main(["-q", "map", str(DATA / "grap_orchard" / "t121804"), "--out", str(out), "--model", str(MODEL),
+                 "--set", "dataset.depth_min_m=0.3", "--set", "dataset.depth_max_m=3.0"]) == 0
+    fruits = read_map_output(out).fruits
+    # the model finds most of the 26 annotated apples and more unannotated ones (DATA.md)
+    votes, _ = id_votes(DATA / "grap_orchard" / "t121804", out, 0.3, 3.0)
+    apples = [g for g in votes if g not in (18, 19)]
+    assert len(apples) >= 20 and len(fruits) >= len(apples)
+    assert load_config(out / "config.yaml").segmentation.method == "onnx"
+    out2 = tmp_path / "onnx_sim"
+    assert main(["-q", "map", str(sim_pair[0]), "--out", str(out2), "--segmenter", "onnx", "--model", str(MODEL),
+                 "--set", "dataset.max_frames=6"]) == 0
+    assert len(read_map_output(out2).poses) == 6 and len(list((out2 / "masks").iterdir())) == 6
