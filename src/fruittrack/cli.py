@@ -63,8 +63,7 @@ def progress(desc: str, quiet: bool = False):
         if bar is None:
             bar = state["bar"] = tqdm(total=total, desc=desc, unit="frame", disable=quiet, leave=False,
                                       file=sys.stderr)
-        bar.n = done
-        bar.refresh()
+        bar.update(done - bar.n)  # update() honours tqdm's refresh interval; refresh() would redraw every frame
         if done >= total:
             bar.close()
 
