@@ -51,13 +51,7 @@ class VoxelLabelMap:
         self._fold()
         if not lut or len(self._pair_labels) == 0:
             return
-        src = np.fromiter(lut.keys(), np.int64)
-        dst = np.fromiter(lut.values(), np.int64)
-        order = np.argsort(src)
-        src, dst = src[order], dst[order]
-        pos = np.clip(np.searchsorted(src, self._pair_labels), 0, len(src) - 1)
-        hit = src[pos] == self._pair_labels
-        self._pair_labels = np.where(hit, dst[pos], self._pair_labels)
+        self._pair_labels = apply_lut(self._pair_labels, lut)
         # two old labels may now be one: merge their counts
         self._pair_keys, self._pair_labels, self._pair_counts = _sum_pairs(
             self._pair_keys, self._pair_labels, self._pair_counts)
@@ -109,6 +103,18 @@ class VoxelLabelMap:
             first[1:] = k[1:] != k[:-1]
             labels[np.searchsorted(self._keys, k[first])] = lab[first]
         return points, colors, labels
+
+
+def apply_lut(values: np.ndarray, lut: dict[int, int]) -> np.ndarray:
+    """Replace every value that is a key of ``lut`` by its entry (vectorised); other values stay."""
+    if not lut:
+        return values
+    src = np.fromiter(lut.keys(), np.int64)
+    dst = np.fromiter(lut.values(), np.int64)
+    order = np.argsort(src)
+    src, dst = src[order], dst[order]
+    pos = np.clip(np.searchsorted(src, values), 0, len(src) - 1)
+    return np.where(src[pos] == values, dst[pos], values)
 
 
 def _sum_pairs(keys: np.ndarray, labels: np.ndarray, counts: np.ndarray):

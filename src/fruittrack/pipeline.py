@@ -19,7 +19,7 @@ from .errors import AlignmentError, InputError
 from .geometry import depth_to_points, invert, transform
 from .instances import observe_instances, paint_labels
 from .io import Sequence, atomic_output_dir, read_label_png, write_label_png
-from .mapping import VoxelLabelMap
+from .mapping import VoxelLabelMap, apply_lut
 from .tracking import ripeness_hue_deg
 from .outputs import FruitTable, MapProducts, read_map_output, write_map_products
 
@@ -216,17 +216,11 @@ def _relabel_outputs(run: SessionRun, lut: dict, seq: Sequence, masks_out: Path)
     if not lut:
         return
     run.voxel_map.relabel(lut)
-    src = np.fromiter(lut.keys(), np.int64)
-    dst = np.fromiter(lut.values(), np.int64)
-    order = np.argsort(src)
-    src, dst = src[order], dst[order]
+    changed = np.fromiter(lut.keys(), np.int64)
     for i, ids in enumerate(run.frame_ids):
-        if not np.isin(ids, src).any():
-            continue
-        path = masks_out / f"{seq.stems[i]}.png"
-        img = read_label_png(path).astype(np.int64)
-        pos = np.clip(np.searchsorted(src, img), 0, len(src) - 1)
-        write_label_png(path, np.where(src[pos] == img, dst[pos], img))
+        if np.isin(ids, changed).any():
+            path = masks_out / f"{seq.stems[i]}.png"
+            write_label_png(path, apply_lut(read_label_png(path).astype(np.int64), lut))
 
 
 def _fruit_table(groups: dict) -> FruitTable:
