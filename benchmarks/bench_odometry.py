@@ -1,4 +1,4 @@
-"""Milliseconds per frame of the ICP odometry on a simulated glasshouse session (640x480, depth 0.4-1.0 m).
+"""Milliseconds per frame of the ICP odometry on a simulated glasshouse session (640x480, fruittrack defaults).
 
     .venv/bin/python benchmarks/bench_odometry.py [--frames 150] [--stride 8 4 2] [--repeat 3] [--workers 1]
 
@@ -70,9 +70,9 @@ def main() -> None:
     args = ap.parse_args()
 
     from fruittrack.config import Config
-    from fruittrack.geometry import depth_to_points
     from fruittrack.io import Sequence
-    from fruittrack.odometry import voxel_downsample_indices
+    from fruittrack.odometry import icp_depth_range_m, icp_voxel_sizes_m, voxel_downsample_indices
+    from fruittrack.pipeline import frame_points
 
     seq = Sequence(simulated_session(f"bench_odometry_{args.frames}", args.frames)[0])
     cam = seq.camera
@@ -83,12 +83,10 @@ def main() -> None:
         cfg = Config()
         cfg.dataset.image_stride = stride
         cfg.odometry.residual = residual
-        d = cfg.dataset
         t0 = time.perf_counter()
-        frames = [depth_to_points(dm, cam.K, cam.T_base_from_cam, stride, d.depth_min_m, d.depth_max_m)[0]
-                  for dm in depths]
+        frames = [frame_points(dm, cam, cfg, i, icp_depth_range_m(cfg)[1])[0] for i, dm in enumerate(depths)]
         points_ms = 1e3 * (time.perf_counter() - t0) / len(depths)
-        src = [len(voxel_downsample_indices(f, cfg.odometry.frame_voxel_size_m)) for f in frames]
+        src = [len(voxel_downsample_indices(f, icp_voxel_sizes_m(cfg)[1])) for f in frames]
         row = {"stride": stride, "residual": residual, "frames": len(frames),
                "points_per_frame": round(float(np.mean([len(f) for f in frames])), 1),
                "icp_source_points_per_frame": round(float(np.mean(src)), 1),

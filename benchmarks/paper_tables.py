@@ -23,7 +23,6 @@ import copy
 import csv
 import hashlib
 import json
-import math
 import os
 import shutil
 import statistics
@@ -68,6 +67,7 @@ BLOCKS = {
               "variants": ["centers2d", "iou", "centers3d_paper", "centers3d"]},
 }
 OURS = "centers3d"  # the variant the noise runs, Table V and the headline comparisons use
+CPU_PART = ("points", "odometry", "tracking", "mapping")  # the stages the reference's 17 ms/frame covers
 NOISE_LEVELS = [(0.01, 0.05), (0.05, 0.10), (0.10, 0.30)]  # (sigma m, invalid fraction): paper Table VI
 
 
@@ -570,13 +570,19 @@ def run_all(args, log) -> dict:
     timing = []
     s0 = seeds[0]
     ref_seq, cur_seq = sess("easy", s0, 0), sess("easy", s0, 1)
-    segs = [("emulator", "YOLO emulator", ["segmentation.method=emulator"], -1),
-            ("masks", "GT masks (no segmentation network)", ["segmentation.method=masks"], -1)]
+    both, serial = ("map", "associate"), ["segmentation.method=masks", "dataset.prefetch_frames=0"]
+    segs = [("emulator", "YOLO emulator", ["segmentation.method=emulator"], -1, both),
+            ("masks", "GT masks (no segmentation network)", ["segmentation.method=masks"], -1, both),
+            ("masks_serial", "GT masks, one thread (no prefetch)", serial, -1, ("map",)),
+            ("masks_reference", "GT masks, one thread, the reference's settings (ICP in the 0.4-1.0 m gate, 1 cm "
+             "voxels, fixed pixel grid)", serial + ["odometry.depth_max_m=1.0", "dataset.stride_jitter=false"], -1,
+             ("map",))]
     if S["onnx"]:
         segs.append(("onnx", f"YOLOv8n-seg ONNX on CPU ({ONNX_MODEL.name}, 2 threads)",
-                     ["segmentation.method=onnx", f"segmentation.onnx.model_path={ONNX_MODEL}"], S["onnx_frames"]))
-    for seg, label, sets, max_frames in segs:
-        for stage in ("map", "associate"):
+                     ["segmentation.method=onnx", f"segmentation.onnx.model_path={ONNX_MODEL}"], S["onnx_frames"],
+                     both))
+    for seg, label, sets, max_frames, stages in segs:
+        for stage in stages:
             # associate runs on the map of the same detector (the ONNX model's on the emulator's map: its
             # detections of simulated peppers mean nothing, only its time counts)
             ref_seg = "emulator" if seg == "onnx" else seg
@@ -693,7 +699,8 @@ def aggregate(R: dict) -> dict:
                 T["table1"].append({
                     "block": block, "variant": v, "regime": regime, "runs": len(sel),
                     **{k: [_g(x, "map", k) for x in e] for k in ("accuracy", "accuracy_total", "precision", "recall", "f1")},
-                    **{k: sum(_g(x, "map", k) or 0 for x in e) for k in ("tpm", "wpm", "tn", "fn", "fp")},
+                    **{k: sum(_g(x, "map", k) or 0 for x in e) for k in ("tpm", "wpm", "tn", "fn", "fp", "matched",
+                                                                           "pred_instances", "gt_instances")},
                     "gt_fruits_in_both": None})
                 if block == "emulator" and v in (OURS, "centers3d_paper"):
                     T["odometry"].append({"stage": "associate", "variant": v, "regime": regime,
@@ -821,12 +828,24 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
             if r["variant"] in (OURS, "centers3d_paper"):
                 paper = f"Ours {paper_range(P['Ours'], 0)} / {paper_range(P['Ours'], 1)}"
             rows.append([regime, VARIANTS[r["variant"]]["label"], pm(r["accuracy"]), pm(r["accuracy_total"]),
-                         pm(r["f1"]), f"{r['tpm']}/{r['wpm']}/{r['tn']}/{r['fn']}/{r['fp']}", paper])
+                         pm(r["f1"]), f"{r['tpm']}/{r['wpm']}/{r['tn']}/{r['fn']}/{r['fp']}",
+                         f"{r.get('matched', '-')} / {r.get('pred_instances', '-')} / {r.get('gt_instances', '-')}",
+                         paper])
         others = "; ".join(f"{k} {paper_range(P[k], 0)} / {paper_range(P[k], 1)}" for k in ("Riccardi [23]", "Fusaro [6]")
                            if any(x is not None for x in P[k]))
-        rows.append([regime, "*paper baselines*", "", "", "", "", others + (" (Fusaro fails on some pairs)" if None in P["Fusaro [6]"] else "")])
+        rows.append([regime, "*paper baselines*", "", "", "", "", "",
+                     others + (" (Fusaro fails on some pairs)" if None in P["Fusaro [6]"] else "")])
     L += md_table(["Regime", "Method", "Acc [%] (Eq. 1)", "Acc [%] (all)", "F1 [%]", "TPM/WPM/TN/FN/FP",
-                   "Paper Acc / F1 [%] (different data)"], rows)
+                   "Matched / predicted / GT instances", "Paper Acc / F1 [%] (different data)"], rows)
+    L += ["", "Only current instances whose sphere overlaps a GT fruit's by IoU > 0.25 enter the table (\"Matched\"; "
+              "sums over seeds): the sphere of an instance is the mean and the largest distance of its map points, so "
+              "a few stray points (mask pixels on the background behind a fruit's edge, the emulator's false "
+              "positives) inflate it. The paper's protocol, and as small a sample as the paper's (its 71.43 % is "
+              "5 of 7).", ""]
+    L += ["Paper Table I per pair (Acc / F1 [%]): " + "; ".join(
+        f"{pair}: " + ", ".join(f"{k} {'-' if P[k][i] is None else f'{P[k][i][0]:.2f} / {P[k][i][1]:.2f}'}"
+                               for k in ("Ours", "Riccardi [23]", "Fusaro [6]"))
+        for regime in REGIMES for P in [PAPER["table1"][regime]] for i, pair in enumerate(P["pairs"])) + "."]
     L.append("")
 
     # ---- Table II
@@ -838,7 +857,9 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
           "including writing the outputs) per frame, the steadier figure on a shared machine; the stages are the per-frame means of summary.json `stage_ms`. `read` and `segmentation` "
           "run in the prefetch thread when `dataset.prefetch_frames` > 0 (then `wait` is the time the main loop "
           "waited for them, and stages overlap: they need not add up to ms/frame). \"Without segmentation\" is "
-          "the `masks` segmenter (it reads the GT instance PNG). The ONNX model is a YOLOv8n-seg for apples: on "
+          "the `masks` segmenter (it reads the GT instance PNG). \"Method\" is the part the reference's C++ core "
+          "covers (no image I/O, segmentation or PNG writing): the per-frame sum of its stages, meaningful in the "
+          "one-thread runs, where nothing runs beside them. The ONNX model is a YOLOv8n-seg for apples: on "
           "simulated peppers only its time means anything.", ""]
     stage_keys = []
     for t in R["timing"]:
@@ -849,8 +870,9 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
     for t in R["timing"]:
         sm = t["summary"]
         hz = sm["fps"]
-        anchor = ANCHORS["map_ms"] if (t["stage"] == "map" and t["segmenter"] == "masks") else (
+        anchor = ANCHORS["map_ms"] if (t["stage"] == "map" and t["segmenter"].startswith("masks")) else (
             ANCHORS["associate_hz"] if (t["stage"] == "associate" and t["segmenter"] == "masks") else "")
+        cpu_part = sum(sm["stage_ms"].get(k, 0.0) for k in CPU_PART)
         paper = ""
         if t["segmenter"] == "onnx":
             paper = f"CPU only: {PAPER['table2']['CPU only']['hz']} Hz, {PAPER['table2']['CPU only']['ms']} ms"
@@ -858,9 +880,11 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
             paper = (f"CPU+GPU (YOLO on GPU): {PAPER['table2']['CPU+GPU']['hz']} Hz, "
                      f"{PAPER['table2']['CPU+GPU']['ms']} ms")
         rows.append([t["stage"], t["label"], sm["frames"], f"{hz:.1f}", f"{1000 / hz:.1f}" if hz else "-",
-                     t.get("cpu_ms_per_frame", "-"), *[f"{sm['stage_ms'].get(k, 0):.1f}" for k in stage_keys],
+                     t.get("cpu_ms_per_frame", "-"), f"{cpu_part:.1f}",
+                     *[f"{sm['stage_ms'].get(k, 0):.1f}" for k in stage_keys],
                      f"{t['peak_rss_mb']:.0f}", paper, anchor])
-    L += md_table(["Stage", "Segmentation", "Frames", "Hz", "ms/frame", "CPU ms/frame", *[f"{k} [ms]" for k in stage_keys],
+    L += md_table(["Stage", "Segmentation", "Frames", "Hz", "ms/frame", "CPU ms/frame",
+                   "Method [ms] (" + " + ".join(CPU_PART) + ")", *[f"{k} [ms]" for k in stage_keys],
                    "Peak RSS [MB]", "Paper (i9-10980XE, different data)", "Reference code (anchor)"], rows)
     pool_hz = {r["variant"]: mean(r["hz"]) for r in T["table3"] if r["block"] == "emulator"}
     L += ["", f"For comparison, the map runs of Table III inside the pool ({S['jobs']} jobs on {m['cores']} cores, "
@@ -889,8 +913,11 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
         L += md_table(["Method", "Det Acc [%]", "Prec [%]", "Rec [%]", "F1 [%]", "Ass Rec [%]", "Ass F1 [%]", "TP",
                        "FN", "Paper Ass Rec [%] (5 sequences, different data)", "Reference code (anchor) [%]"], rows)
         L.append("")
-    L += [f"Paper detection (its YOLO): precision {rng_str(P3['det_precision'], 2)}%, recall "
-          f"{rng_str(P3['det_recall'], 2)}%.", ""]
+    L += ["Paper Table III per sequence (its YOLO; association recall [%]):", ""]
+    L += md_table(["Sequence", "Centers2d", "IoU", "Ours", "Det Prec [%]", "Det Rec [%]"],
+                  [[seq, *(f"{P3[k][i]:.2f}" for k in ("centers2d", "iou", "centers3d", "det_precision", "det_recall"))]
+                   for i, seq in enumerate(P3["sequences"])])
+    L.append("")
 
     # ---- Table IV
     L += ["## Table IV - inter-session association", "",
@@ -915,8 +942,12 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
         L += md_table(["Regime", "Method", "Det Acc [%]", "Det Rec [%]", "Det F1 [%]", "Ass Rec [%]", "Ass F1 [%]",
                        "TP", "FN", "Ignored", "Paper Rec / F1 [%] (different data)", "Reference code (anchor) [%]"], rows)
         L.append("")
-    L += ["Paper pairs: easy = June20-row3/June22-row3, June20-row3/July07-row3, June22-row3/July07-row3; "
-          "hard = June20-row4/June22-row4.", ""]
+    L += ["Paper Table IV per pair (association recall / F1 [%]; easy = its row-3 pairs, hard = its row-4 pair):", ""]
+    L += md_table(["Regime", "Pair", "Centers2d", "IoU", "Ours"],
+                  [[regime, pair, *(f"{P4[regime][k][i][0]:.2f} / {P4[regime][k][i][1]:.2f}"
+                                    for k in ("centers2d", "iou", "centers3d"))]
+                   for regime in REGIMES for i, pair in enumerate(P4[regime]["pairs"])])
+    L.append("")
 
     # ---- Table V
     L += ["## Table V - fruit displacement between sessions", "",
@@ -944,7 +975,8 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
           f"then a fraction of pixels invalid (`dataset.noise_sigma_m`, `dataset.noise_invalid_fraction`, seeded by "
           f"`seed`); the reference map is the noise-free one. Mean ± std of {S['noise_runs']} noise samples on the "
           f"seed-0 pair of each regime, Centers3d (fruittrack default), emulator. Row sigma 0 is the noise-free run "
-          "(Table IV).", ""]
+          "(Table IV, seed 0 only). Table I F1 \"-\": no current instance with a reference id overlapped a GT fruit "
+          "(the drift moves the current map off the GT).", ""]
     rows = []
     for r in T["table6"]:
         regime = r["regime"]
@@ -952,7 +984,8 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
             paper = "noise-free: Table IV"
         else:
             paper = "; ".join(f"{v[r['level']][0]:.2f} / {v[r['level']][1]:.2f}" for v in PAPER["table6"][regime].values())
-        rows.append([regime, f"{100 * r['sigma_m']:g}", f"{100 * r['invalid']:g}", pm(r["recall"], 2), pm(r["f1"], 2),
+        rows.append([regime, f"{100 * r['sigma_m']:g}" if r["level"] is not None else "0 (noise-free, seed 0)",
+                     f"{100 * r['invalid']:g}", pm(r["recall"], 2), pm(r["f1"], 2),
                      pm(r.get("map_f1") or [], 1) if r["level"] is not None else "", 
                      pm(r.get("drift_m") or [], 3, 1.0) if r["level"] is not None else "", paper])
     L += md_table(["Regime", "sigma [cm]", "Invalid [%]", "Ass Rec [%]", "Ass F1 [%]", "Table I F1 [%]",

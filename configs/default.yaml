@@ -5,6 +5,7 @@ dataset:
   depth_min_m: 0.4
   depth_max_m: 1.0
   image_stride: 8
+  stride_jitter: true
   depth_scale: null
   max_frames: -1
   noise_sigma_m: 0.0
@@ -43,8 +44,9 @@ segmentation:
 odometry:
   mode: icp
   residual: point_to_plane
-  voxel_size_m: 0.01
-  frame_voxel_size_m: 0.015
+  depth_max_m: 2.0
+  voxel_size_m: null
+  frame_voxel_size_m: null
   max_points_per_voxel: 5
   local_map_radius_m: 3.0
   initial_threshold_m: 0.05

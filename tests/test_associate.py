@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import csv
+import shutil
 
 import numpy as np
 import pytest
 
+from fruittrack.alignment import stable_mask
 from fruittrack.cli import main
 from fruittrack.config import load_config
 from fruittrack.geometry import invert
@@ -87,6 +89,27 @@ def test_associations_csv_statuses(easy_pair):
 def test_trajectory_in_reference_frame(sim_pair, ref_map, associated):
     out, _ = associated
     assert ate_in_reference_frame(sim_pair[0], sim_pair[1], out) < 0.02
+
+
+def test_reference_far_points_anchor_the_later_session(sim_pair, ref_map, associated, tmp_path):
+    """The current session registers against the reference's static points: its stable band without the fruits,
+    and the far structure (floor, pipes, next row). A reference without far points (older outputs) makes the
+    current session register within the fruit gate only."""
+    out, res = associated
+    ref = read_map_output(ref_map)
+    info = res.extra["alignment"]["static_points"]
+    assert info["far"] > 1000 and info["near"] > 1000
+    a = load_config().alignment
+    band = stable_mask(ref.points, a.up_axis, a.stable_min_m, a.stable_max_m)
+    assert info["near"] == int((band & (ref.labels == 0)).sum()) < int(band.sum())  # no fruit point among them
+    old = tmp_path / "ref_without_far"
+    shutil.copytree(ref_map, old)
+    data = dict(np.load(old / "map.npz"))
+    del data["far_points"]
+    np.savez_compressed(old / "map.npz", **data)
+    res2 = run_associate(old, sim_pair[1], tmp_path / "a", load_config())
+    assert res2.extra["alignment"]["static_points"]["far"] == 0
+    assert ate_in_reference_frame(sim_pair[0], sim_pair[1], tmp_path / "a") < 0.03
 
 
 def test_global_registration_recovers_large_start_offset(sim_pair, ref_map, tmp_path):

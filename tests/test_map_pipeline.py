@@ -60,6 +60,26 @@ def test_outputs_are_complete_and_consistent(mapped):
     assert load_config(out / "config.yaml") == load_config()
 
 
+def test_map_keeps_the_fruit_gate_while_the_icp_sees_further(mapped):
+    """The ICP registers points up to odometry.depth_max_m (2 m: the next row at 1.6 m), the labelled map holds only
+    those inside the fruit gate (0.4-1.0 m): every map point lies within 1.0 m (+ one voxel) of the camera along its
+    optical axis in some frame, and the next row is absent."""
+    seq_dir, out, _ = mapped
+    seq, m = Sequence(seq_dir), read_map_output(out)
+    T_world_from_cam = m.poses @ seq.camera.T_base_from_cam
+    R, t = T_world_from_cam[:, :3, :3], T_world_from_cam[:, :3, 3]
+    z = np.einsum("fk,fnk->fn", R[:, :, 2], m.points[None, :, :] - t[:, None, :])  # depth in every frame
+    z[z <= 0] = np.inf
+    assert z.min(axis=0).max() < 1.0 + 0.02
+    # what lies beyond the gate is kept apart, one point per 2 cm ICP voxel, for a later session to register on
+    far = m.far_points
+    assert len(far) > 1000
+    zf = np.einsum("fk,fnk->fn", R[:, :, 2], far[None, :, :] - t[:, None, :])
+    zf[zf <= 0] = np.inf
+    zmin = zf.min(axis=0)  # the sideways jitter of the simulated robot moves the boundary by a few cm
+    assert np.percentile(zmin, 1) > 0.95 and zmin.max() < 2.0 + 0.04
+
+
 def test_deterministic_outputs(sim_pair, mapped, tmp_path):
     seq_dir, out, _ = mapped
     out2 = tmp_path / "again"

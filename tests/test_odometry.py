@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from fruittrack.config import Config
-from fruittrack.geometry import depth_to_points, invert, make_T
-from fruittrack.odometry import (FeatureMotion, Odometry, VoxelStore, make_feature_motion, make_odometry,
-                                 rotation_angle, voxel_downsample_indices)
+from fruittrack.geometry import depth_to_points, invert, make_T, stride_offset
+from fruittrack.odometry import (FeatureMotion, Odometry, VoxelStore, icp_depth_range_m, make_feature_motion,
+                                 make_odometry, rotation_angle, voxel_downsample_indices)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 TUM = DATA / "tum_fr1_xyz"
@@ -133,6 +133,36 @@ def test_voxel_downsample_keeps_first_point_per_voxel():
     assert voxel_downsample_indices(pts, 0.01).tolist() == [0, 2]
 
 
+def test_stride_offset_moves_the_grid_over_the_whole_cell():
+    offs = [stride_offset(i, 8) for i in range(64)]
+    assert offs[0] == (0, 0) and all(0 <= u < 8 and 0 <= v < 8 for u, v in offs)
+    assert len(set(offs)) >= 48  # low-discrepancy: most of the 64 cells within 64 frames
+    assert stride_offset(5, 1) == (0, 0)
+    depth = np.full((48, 64), 0.7, np.float32)
+    K = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
+    pts, v, u = depth_to_points(depth, K, np.eye(4), 8, 0.4, 1.0, offset=(3, 5))
+    assert len(pts) == 8 * 6 and set(u % 8) == {3} and set(v % 8) == {5}
+    np.testing.assert_allclose(pts[:, 0], (u - 32) * 0.7 / 60.0)
+
+
+def test_random_voxel_sample_is_unbiased_and_seeded():
+    """One point per voxel drawn at random: over many voxels the kept points sit at the voxel centre on average,
+    where "first in input order" (the reference's) always keeps a corner; the same seed draws the same points."""
+    g = (np.arange(40) + 0.5) * 0.005  # 40 x 40 points, 4 x 4 per 2 cm voxel, in input (pixel) order
+    pts = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    pts = np.hstack([pts, np.full((len(pts), 1), 0.5)])
+    offsets = {}
+    for mode in ("random", "first"):
+        odo = Odometry(voxel_size_m=0.04, frame_voxel_size_m=0.02, voxel_sample=mode, seed=3)
+        idx = odo.register_frame(pts).source_idx
+        assert len(idx) == 100  # one per 2 cm voxel
+        offsets[mode] = (pts[idx, :2] % 0.02 - 0.01).mean(axis=0)
+        again = Odometry(voxel_size_m=0.04, frame_voxel_size_m=0.02, voxel_sample=mode, seed=3)
+        assert np.array_equal(again.register_frame(pts).source_idx, idx)
+    np.testing.assert_allclose(offsets["first"], [-0.0075, -0.0075])
+    assert np.abs(offsets["random"]).max() < 0.0015
+
+
 def test_voxel_store_caps_points_and_crops_by_first_point():
     store = VoxelStore(0.1, 3)
     pts = np.array([[0.01, 0.01, 0.01]] * 5 + [[0.5, 0.0, 0.0]])
@@ -181,9 +211,19 @@ def test_make_odometry_reads_the_config():
     cfg.dataset.depth_max_m = 1.5
     cfg.odometry.residual = "point_to_point"
     odo = make_odometry(cfg, make_T(None, [1.0, 2.0, 3.0]))
-    assert odo.max_range_m == 1.5 and odo.residual == "point_to_point"
+    # map: the ICP range is the larger of the fruit gate and odometry.depth_max_m (2.0); voxels range / 100, x 1.5
+    assert odo.max_range_m == 2.0 and odo.residual == "point_to_point"
+    assert odo.voxel_size_m == pytest.approx(0.02) and odo.frame_voxel_size_m == pytest.approx(0.03)
     np.testing.assert_allclose(odo.predict_next_pose()[:3, 3], [1.0, 2.0, 3.0])
     assert make_feature_motion(cfg, None) is None
+    # associate on a reference without far points: the fruit gate only
+    two = make_odometry(cfg, gate_only=True)
+    assert two.max_range_m == 1.5 and two.voxel_size_m == pytest.approx(0.015)
+    assert icp_depth_range_m(cfg, gate_only=True) == (0.4, 1.5)
+    cfg.dataset.depth_max_m = 4.0  # a wider fruit gate widens the ICP range too
+    cfg.odometry.voxel_size_m, cfg.odometry.frame_voxel_size_m = 0.05, 0.06  # explicit sizes win over the rule
+    odo = make_odometry(cfg)
+    assert odo.max_range_m == 4.0 and (odo.voxel_size_m, odo.frame_voxel_size_m) == (0.05, 0.06)
 
 
 # ------------------------------------------------------------------------------------------ synthetic accuracy

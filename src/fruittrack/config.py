@@ -25,6 +25,9 @@ class DatasetConfig:
     depth_max_m: float = 1.0
     # Every 8th pixel row and column, as the reference's paper config (config/default.yaml, image_stride 8).
     image_stride: int = 8
+    # Move the stride grid's origin every frame (R2 sequence over the stride cell; geometry.stride_offset). A grid
+    # fixed to the image biases ICP towards zero image motion; off reproduces the reference's fixed grid.
+    stride_jitter: bool = True
     # None: take depth_scale from params.yaml, else 1000 (millimetres), as the reference.
     depth_scale: Optional[float] = None
     # -1: all frames.
@@ -118,9 +121,21 @@ class OdometryConfig:
     # along the map point's normal (map points without a planar neighbourhood keep point-to-point); on the simulated
     # glasshouse row at stride 8 it cuts the drift from ~6 % to ~0.3-0.5 % of the distance (see odometry.py).
     residual: Literal["point_to_plane", "point_to_point"] = "point_to_plane"
-    # Reference: voxel_size = depth_max/100, frame downsampling 1.5 * voxel_size, 5 points per voxel.
-    voxel_size_m: float = 0.01
-    frame_voxel_size_m: float = 0.015
+    # Depth range of the points the ICP of `map` uses: (dataset.depth_min_m, max(dataset.depth_max_m, this)). The
+    # fruit gate (dataset.depth_max_m) keeps the current row's fruits; registration wants more: a heading error
+    # shows as parallax between near and far structure, and within 0.4-1.0 m of a row the scene is nearly one
+    # surface, so a sideways translation and a small turn look alike. On the simulated 6 m rows (camera 0.6 m from
+    # the plants, the next row at 1.6 m) 1.0 m gives 1.8-2.2 % drift, 2.0 m 0.4-0.8 %. Set it to where the sensor
+    # still measures static structure (next row, floor, pipes) to ~1-2 cm; set it to dataset.depth_max_m for a
+    # close-up scene with nothing static behind it. What the ICP registers beyond the fruit gate is saved with the
+    # map (map.npz far_points): `associate` registers against it; on a reference without it (older outputs, or
+    # this set to the fruit gate) `associate` uses the fruit gate only, as current points without a reference
+    # counterpart would lock in the start offset.
+    depth_max_m: float = 2.0
+    # None: the reference's rule on the ICP's depth range, voxel_size = depth_max / 100 (0.02 m at 2 m), frame
+    # downsampling 1.5 voxels (the reference at depth_max 1.0 m: 0.01 / 0.015).
+    voxel_size_m: Optional[float] = None
+    frame_voxel_size_m: Optional[float] = None
     max_points_per_voxel: int = 5
     # Reference: local_map_size = 3 * depth_max.
     local_map_radius_m: float = 3.0

@@ -82,16 +82,32 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> np.nd
     return T
 
 
+def stride_offset(frame: int, stride: int) -> tuple[int, int]:
+    """Pixel offset ``(du, dv)`` in ``[0, stride)^2`` of frame ``frame``'s sampling grid: the additive R2
+    low-discrepancy sequence (Roberts 2018), so that over a few frames the offsets cover the stride cell evenly.
+
+    A grid fixed to the image moves with the camera: ICP against a map built from the same grid is pulled towards
+    zero image motion, i.e. reads part of a sideways translation as a rotation (on the simulated row, with depth to
+    1.5 m, the heading error grows by 0.2 deg per frame). A moving grid samples the scene, not the image."""
+    if stride <= 1:
+        return 0, 0
+    a1, a2 = 0.7548776662466927, 0.5698402909980532  # 1/phi2, 1/phi2^2 (phi2: the plastic number)
+    return int((frame * a1) % 1.0 * stride), int((frame * a2) % 1.0 * stride)
+
+
 def depth_to_points(depth_m: np.ndarray, K: np.ndarray, T_base_from_cam: np.ndarray, stride: int = 1,
-                    depth_min_m: float = 0.0, depth_max_m: float = np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Back-project every ``stride``-th pixel whose depth lies strictly inside (depth_min_m, depth_max_m).
+                    depth_min_m: float = 0.0, depth_max_m: float = np.inf,
+                    offset: tuple[int, int] = (0, 0)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Back-project every ``stride``-th pixel, starting at pixel ``offset = (u0, v0)``, whose depth lies strictly
+    inside (depth_min_m, depth_max_m).
 
     Returns ``points_base (N,3)``, and the pixel rows ``v (N,)`` and columns ``u (N,)`` they came from, so colours
     and labels can be gathered with ``image[v, u]``. The gate is exclusive as in the reference (Mapping.cpp).
     """
-    sub = depth_m[::stride, ::stride]
+    u0, v0 = offset
+    sub = depth_m[v0::stride, u0::stride]
     valid = (sub > depth_min_m) & (sub < depth_max_m) & np.isfinite(sub)
     vs, us = np.nonzero(valid)
-    vs, us = vs * stride, us * stride
+    vs, us = vs * stride + v0, us * stride + u0
     pts_cam = backproject(us.astype(np.float64), vs.astype(np.float64), depth_m[vs, us], K)
     return transform(T_base_from_cam, pts_cam), vs, us

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from .geometry import backproject, transform
-from .segmentation.base import Detections
+from .segmentation.base import Detections, mask_window
 from .tracking import FrameObservations
 
 
@@ -29,10 +29,10 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
     """Detections of one frame -> (observations of the kept instances, indices of the kept detections)."""
     h, w = depth_m.shape
     T_world_from_cam = T_world_from_base @ T_base_from_cam
-    keep, cents, diams, border, colors = [], [], [], [], []
+    keep, cents, diams, border, colors, windows = [], [], [], [], [], []
     f = 0.5 * (K[0, 0] + K[1, 1])
     for k in range(len(det)):
-        sl = mask_window(det.masks[k])
+        sl = det.window(k)
         if sl is None:
             continue
         m = det.masks[k][sl]  # work inside the mask's own bounding window: masks are small, frames are not
@@ -55,6 +55,7 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
         if centroid == "center":
             p_cam = p_cam * (1.0 + 0.5 * diam / np.linalg.norm(p_cam))
         keep.append(k)
+        windows.append(sl)
         cents.append(transform(T_world_from_cam, p_cam[None])[0])
         diams.append(diam)
         if rgb is not None:
@@ -70,25 +71,19 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
         np.array(border, dtype=bool),
         T_world_from_base,
         np.array(colors, dtype=np.float64).reshape(-1, 3) if rgb is not None else None,
+        windows,
     )
     return obs, keep_idx
 
 
-def mask_window(mask: np.ndarray) -> tuple[slice, slice] | None:
-    """The bounding window (rows, cols) of a binary mask (H,W), or None when it is empty."""
-    rows = np.flatnonzero(mask.any(axis=1))
-    if len(rows) == 0:
-        return None
-    cols = np.flatnonzero(mask.any(axis=0))
-    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
-
-
-def paint_labels(masks: np.ndarray, ids: np.ndarray, scores: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
-    """Instance-id image (H,W) int64: where masks overlap, the more confident detection wins."""
+def paint_labels(masks: np.ndarray, ids: np.ndarray, scores: np.ndarray | None, shape: tuple[int, int],
+                 windows: list | None = None) -> np.ndarray:
+    """Instance-id image (H,W) int64: where masks overlap, the more confident detection wins. ``windows``: the
+    masks' bounding windows where known (:func:`mask_window`)."""
     out = np.zeros(shape, np.int64)
     order = np.argsort(scores, kind="stable") if scores is not None and len(scores) else range(len(ids))
     for k in order:
-        sl = mask_window(masks[k])
+        sl = mask_window(masks[k]) if windows is None else windows[k]
         if sl is not None:
             out[sl][masks[k][sl]] = ids[k]
     return out

@@ -3,8 +3,8 @@
 Per frame, :meth:`Odometry.register_frame` reads like the paper:
 
 1. downsample the frame: at ``map_frame_voxel_size_m`` (half a map voxel, KISS-ICP) for the map and at
-   ``frame_voxel_size_m`` for the ICP source; the first point of each voxel is kept (the reference's
-   ``VoxelDownSample``);
+   ``frame_voxel_size_m`` for the ICP source; one point of each voxel is kept, drawn at random (seeded), where the
+   reference's ``VoxelDownSample`` keeps the first in pixel order;
 2. initial guess from the constant-velocity model, ``last_pose @ last_delta`` (or ``T_guess``, e.g. from
    :class:`FeatureMotion`);
 3. KISS-ICP's adaptive threshold ``sigma``: correspondences up to ``3 sigma``, a Geman-McClure kernel of scale
@@ -22,6 +22,10 @@ noise on; drift = end-point error over 2 m travelled):
 
 * Residual: point-to-plane by default (``residual``; point-to-point is one setting away). Point-to-point against a
   map sampled like the frame snaps the sampling grids together; drift 6.7 % of the distance, point-to-plane 0.3 %.
+* Voxel sampling: a random point per voxel (``voxel_sample``), not the first in pixel order. The first pixel of a
+  voxel is always its top-left one, a choice fixed to the camera, and it biased the heading by about -0.002 deg
+  per frame (on the 6 m simulated rows, drift 0.9-1.0 % -> 0.5-0.8 %). The draws come from a generator seeded by
+  ``seed``, so the poses stay the same from run to run.
 * Threshold scale: the reference's ``initial_threshold 2.0 m`` / ``min_motion_th 0.01 m`` are LiDAR values. At
   ~1.3 cm per frame almost no model error exceeds 1 cm, so ``sigma`` stays near 2 m, every point of the frame is a
   correspondence and the kernel rejects nothing. Defaults here 0.05 m / 1 mm (the config says why).
@@ -422,7 +426,7 @@ class Odometry:
     Poses are ``T_world_from_base``; the points given to :meth:`register_frame` are in the base frame.
     The first frame gets ``T_world_from_base_init`` (identity by default).
 
-    The positional arguments are those of ``OdometryConfig`` (``max_range_m`` = the depth gate's maximum); the
+    The positional arguments are those of ``OdometryConfig`` (``max_range_m`` = the depth range's maximum); the
     keyword-only ones are implementation choices, documented in the module docstring:
 
     * ``residual``: "point_to_plane" (default) or "point_to_point" (the paper's and KISS-ICP's). Point-to-plane
@@ -444,6 +448,8 @@ class Odometry:
       rebuilt, cKDTree query threads; more threads did not pay on 2 shared cores).
     * ``nn_tolerance_m``: a correspondence may be this much farther than the exact nearest map point (default 0.2
       map voxels; 0 = exact).
+    * ``voxel_sample``: "random" (default; one point per voxel drawn with a generator seeded by ``seed``) or "first"
+      (the first point in input order, the reference's).
     """
 
     def __init__(self, voxel_size_m: float = 0.01, frame_voxel_size_m: float = 0.015, max_points_per_voxel: int = 5,
@@ -456,7 +462,7 @@ class Odometry:
                  kernel: str = "geman_mcclure", kernel_factor: float = 1.0, inlier_factor: float = 3.0,
                  integrate_failed: bool = False, map_frame_voxel_size_m: float | None = None, knn: int = 5,
                  rebuild_fraction: float = 0.2, workers: int = 1, max_consecutive_failures: int = 5,
-                 nn_tolerance_m: float | None = None):
+                 nn_tolerance_m: float | None = None, voxel_sample: str = "random", seed: int = 0):
         for name, value in (("voxel_size_m", voxel_size_m), ("frame_voxel_size_m", frame_voxel_size_m),
                             ("local_map_radius_m", local_map_radius_m), ("initial_threshold_m", initial_threshold_m),
                             ("max_range_m", max_range_m), ("convergence_eps", convergence_eps),
@@ -472,6 +478,9 @@ class Odometry:
             raise ConfigError(f"odometry.residual: expected point_to_point or point_to_plane, got {residual!r}")
         if not plane_regularization >= 0:
             raise ConfigError("odometry.plane_regularization must be >= 0")
+        if voxel_sample not in ("random", "first"):
+            raise ConfigError(f"odometry voxel_sample: expected random or first, got {voxel_sample!r}")
+        self._rng = np.random.default_rng(seed) if voxel_sample == "random" else None
         if kernel not in ("geman_mcclure", "kiss"):
             raise ConfigError(f"odometry kernel: expected geman_mcclure or kiss, got {kernel!r}")
         self.kernel = kernel
@@ -602,6 +611,8 @@ class Odometry:
             guess = orthonormalize(guess)
         sigma = self.threshold.sigma
         valid_idx = self._valid_idx(pts_in)
+        if self._rng is not None:  # "first of a voxel" in a random order: a random point of each voxel
+            valid_idx = valid_idx[self._rng.permutation(len(valid_idx))]
         map_idx = valid_idx[voxel_downsample_indices(pts_in[valid_idx], self.map_frame_voxel_size_m)]
         src_idx = map_idx[voxel_downsample_indices(pts_in[map_idx], self.frame_voxel_size_m)]
         source = pts_in[src_idx]
@@ -999,15 +1010,35 @@ class FeatureMotion:
 # --------------------------------------------------------------------------------------------- factory
 
 
-def make_odometry(cfg: "Config", T_init: np.ndarray | None = None) -> Odometry:
-    """The odometry of ``cfg.odometry`` (``max_range_m`` = ``cfg.dataset.depth_max_m``)."""
-    o = cfg.odometry
-    max_range = cfg.dataset.depth_max_m
+def icp_depth_range_m(cfg: "Config", gate_only: bool = False) -> tuple[float, float]:
+    """Depth range (min, max) in metres of the points the odometry registers: the fruit gate's minimum, and the
+    larger of the fruit gate's and ``odometry.depth_max_m``'s maximum; with ``gate_only`` the fruit gate alone (a
+    reference map without points beyond it, see OdometryConfig)."""
+    d, o = cfg.dataset, cfg.odometry
+    max_range = d.depth_max_m if gate_only else max(d.depth_max_m, o.depth_max_m)
     if not np.isfinite(max_range) or max_range <= 0:
-        raise ConfigError(f"dataset.depth_max_m must be a positive number for the ICP odometry, got {max_range!r}")
+        raise ConfigError("dataset.depth_max_m / odometry.depth_max_m must be positive numbers for the ICP "
+                          f"odometry, got {d.depth_max_m!r} / {o.depth_max_m!r}")
+    return d.depth_min_m, max_range
+
+
+def icp_voxel_sizes_m(cfg: "Config", gate_only: bool = False) -> tuple[float, float]:
+    """(map voxel, frame voxel) in metres: ``odometry.voxel_size_m`` / ``frame_voxel_size_m``, or where unset the
+    reference's rule ``voxel = depth_max / 100``, ``frame voxel = 1.5 voxel`` on :func:`icp_depth_range_m`."""
+    o = cfg.odometry
+    voxel = o.voxel_size_m if o.voxel_size_m is not None else icp_depth_range_m(cfg, gate_only)[1] / 100.0
+    return voxel, o.frame_voxel_size_m if o.frame_voxel_size_m is not None else 1.5 * voxel
+
+
+def make_odometry(cfg: "Config", T_init: np.ndarray | None = None, gate_only: bool = False) -> Odometry:
+    """The odometry of ``cfg.odometry`` over the depth range of :func:`icp_depth_range_m` with the voxel sizes of
+    :func:`icp_voxel_sizes_m`."""
+    o = cfg.odometry
+    max_range = icp_depth_range_m(cfg, gate_only)[1]
+    voxel, frame_voxel = icp_voxel_sizes_m(cfg, gate_only)
     return Odometry(
-        voxel_size_m=o.voxel_size_m,
-        frame_voxel_size_m=o.frame_voxel_size_m,
+        voxel_size_m=voxel,
+        frame_voxel_size_m=frame_voxel,
         max_points_per_voxel=o.max_points_per_voxel,
         local_map_radius_m=o.local_map_radius_m,
         initial_threshold_m=o.initial_threshold_m,
@@ -1021,6 +1052,7 @@ def make_odometry(cfg: "Config", T_init: np.ndarray | None = None) -> Odometry:
         min_fitness=o.min_fitness,
         T_world_from_base_init=T_init,
         residual=o.residual,
+        seed=cfg.seed,
     )
 
 
@@ -1030,4 +1062,4 @@ def make_feature_motion(cfg: "Config", camera) -> FeatureMotion | None:
     delta is not None else ``odo.predict_next_pose()``; ``odo.register_frame(points, T_guess=guess)``."""
     if cfg.odometry.initial_guess != "features":
         return None
-    return FeatureMotion(camera.K, camera.T_base_from_cam, cfg.dataset.depth_min_m, cfg.dataset.depth_max_m)
+    return FeatureMotion(camera.K, camera.T_base_from_cam, *icp_depth_range_m(cfg))

@@ -2,7 +2,9 @@
 
 - ``map.ply``: xyz float32, red/green/blue uchar, ``int instance_id`` (0 = background) per point.
 - ``map.npz``: ``points (N,3) float32``, ``colors (N,3) uint8``, ``labels (N,) int32``, ``poses (F,4,4)``
-  world_from_base, ``fruit_ids (M,) int32``, ``fruit_centroids (M,3)``, ``stems (F,)``.
+  world_from_base, ``fruit_ids (M,) int32``, ``fruit_centroids (M,3)``, ``fruit_hue_deg (M,)``, ``stems (F,)``,
+  ``far_points (K,3) float32``: what the odometry registered beyond the fruit gate (one point per ICP voxel), the
+  static anchors of a later ``associate``.
 - ``poses.txt`` (KITTI), ``fruits.csv`` (``id,x,y,z,n_observations,first_frame,last_frame,diameter_m``).
 - ``masks/<stem>.png``: uint16 tracked ids per frame (0 = background), written by the pipeline.
 - ``config.yaml`` (resolved), ``summary.json``.
@@ -143,6 +145,11 @@ class MapOutput:
     stems: list
     fruits: FruitTable
     npz: dict
+
+    @property
+    def far_points(self) -> np.ndarray:
+        """(K,3) world points registered beyond the fruit gate (empty for outputs without them)."""
+        return self.npz.get("far_points", np.zeros((0, 3))).astype(np.float64).reshape(-1, 3)
 
     @property
     def masks_dir(self) -> Path:

@@ -16,7 +16,7 @@ import numpy as np
 
 from .config import Config, dump_yaml
 from .errors import AlignmentError, InputError
-from .geometry import depth_to_points, invert, transform
+from .geometry import depth_to_points, invert, stride_offset, transform
 from .instances import observe_instances, paint_labels
 from .io import Sequence, atomic_output_dir, read_label_png, write_label_png
 from .mapping import VoxelLabelMap, apply_lut
@@ -83,6 +83,7 @@ class SessionRun:
     timer: StageTimer
     odometry_failures: int
     seconds: float
+    far_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (K,3) world, beyond the fruit gate
 
 
 def corrupt_depth(depth_m: np.ndarray, sigma_m: float, invalid_fraction: float, seed: int, frame: int) -> np.ndarray:
@@ -129,19 +130,33 @@ def prefetched(load: Callable[[int], tuple], n: int, ahead: int, timer: StageTim
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _make_odometry(cfg: Config, T_init: np.ndarray):
-    from .odometry import make_odometry
+def _make_odometry(cfg: Config, T_init: np.ndarray, gate_only: bool):
+    """The odometry, the maximum depth of the points it registers and its map voxel."""
+    from .odometry import icp_depth_range_m, icp_voxel_sizes_m, make_odometry
 
-    return make_odometry(cfg, T_init)
+    return (make_odometry(cfg, T_init, gate_only), icp_depth_range_m(cfg, gate_only)[1],
+            icp_voxel_sizes_m(cfg, gate_only)[0])
+
+
+def frame_points(depth_m: np.ndarray, cam, cfg: Config, frame: int, depth_max_m: float):
+    """``points_base (N,3)``, ``v``, ``u`` of one frame's sampled pixels with depth in (depth_min_m, depth_max_m),
+    and the mask ``(N,)`` of those inside the fruit gate (``dataset.depth_max_m``), which alone enter the map."""
+    d = cfg.dataset
+    offset = stride_offset(frame, d.image_stride) if d.stride_jitter else (0, 0)
+    pts, vs, us = depth_to_points(depth_m, cam.K, cam.T_base_from_cam, d.image_stride, d.depth_min_m, depth_max_m,
+                                  offset)
+    return pts, vs, us, depth_m[vs, us] < d.depth_max_m
 
 
 def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_from_base0: np.ndarray,
                 static_points_world: np.ndarray | None = None, progress: Progress = None,
-                on_first_frame: Callable | None = None) -> SessionRun:
+                on_first_frame: Callable | None = None, gate_only: bool = False) -> SessionRun:
     """Per frame: segment, estimate the pose, compute fruit centroids, give ids, integrate into the voxel map.
 
     Poses come from ICP against the local map (Sec. III-A) or from poses.txt (``odometry.mode: given``). The ICP
-    pose, not the pre-ICP guess of the reference code, places the centroids: it is the better estimate.
+    pose, not the pre-ICP guess of the reference code, places the centroids: it is the better estimate. The points
+    the ICP registers beyond the fruit gate are kept apart (``far_points``, one per ICP voxel): a later session
+    registers against them too. ``gate_only``: register within the fruit gate (a reference without far points).
     """
     from .segmentation import make_segmenter
 
@@ -153,15 +168,16 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
         if seq.poses is None:
             raise InputError(seq.root / "poses.txt", "missing; odometry.mode 'given' needs one pose per frame")
         T_align = T_world_from_base0 @ invert(seq.poses[0])
-        odometry = None
+        odometry, icp_max_m, icp_voxel_m = None, d.depth_max_m, cfg.mapping.voxel_size_m
     else:
         from .odometry import make_feature_motion
 
-        odometry = _make_odometry(cfg, T_world_from_base0)
+        odometry, icp_max_m, icp_voxel_m = _make_odometry(cfg, T_world_from_base0, gate_only)
         features = make_feature_motion(cfg, cam)  # None unless odometry.initial_guess is "features"
         if static_points_world is not None and len(static_points_world):
             odometry.add_static_points(static_points_world)
     vmap = VoxelLabelMap(cfg.mapping.voxel_size_m)
+    far_map = VoxelLabelMap(icp_voxel_m) if icp_max_m > d.depth_max_m else None
     timer = StageTimer()
     poses, frame_ids, failures = [], [], 0
     masks_out.mkdir(parents=True, exist_ok=True)
@@ -178,8 +194,7 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
 
     for i, (frame, det) in enumerate(prefetched(load, n, d.prefetch_frames, timer)):
         with timer("points"):
-            pts_base, vs, us = depth_to_points(frame.depth_m, cam.K, cam.T_base_from_cam, d.image_stride,
-                                               d.depth_min_m, d.depth_max_m)
+            pts_base, vs, us, gate = frame_points(frame.depth_m, cam, cfg, i, icp_max_m)
         with timer("odometry"):
             if given:
                 T = T_align @ seq.poses[i]
@@ -192,13 +207,18 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
                 T = res.T_world_from_base
                 failures += 0 if res.ok else 1
         poses.append(T)
+        if far_map is not None and not gate.all():
+            with timer("mapping"):
+                far = transform(T, pts_base[~gate])
+                far_map.integrate(far, np.zeros((len(far), 3), np.uint8), np.zeros(len(far), np.int64))
+        pts_base, vs, us = pts_base[gate], vs[gate], us[gate]
         if i == 0 and on_first_frame is not None:
             on_first_frame(transform(T, pts_base))
         with timer("tracking"):
             obs, keep = observe_instances(det, frame.depth_m, cam.K, T, cam.T_base_from_cam, i, d.depth_min_m,
                                           d.depth_max_m, cfg.tracking.centroid, frame.rgb)
             ids = tracker.step(obs)
-            labels_img = paint_labels(obs.masks, ids, det.scores[keep], frame.depth_m.shape)
+            labels_img = paint_labels(obs.masks, ids, det.scores[keep], frame.depth_m.shape, obs.windows)
         with timer("mapping"):
             vmap.integrate(transform(T, pts_base), frame.rgb[vs, us], labels_img[vs, us])
         with timer("write"):
@@ -206,8 +226,9 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
         frame_ids.append(np.unique(ids))
         if progress:
             progress(i + 1, n)
+    far_points = far_map.extract()[0] if far_map is not None else np.zeros((0, 3))
     return SessionRun(np.array(poses).reshape(-1, 4, 4), vmap, frame_ids, timer, failures,
-                      time.perf_counter() - t_start)
+                      time.perf_counter() - t_start, far_points)
 
 
 def _relabel_outputs(run: SessionRun, lut: dict, seq: Sequence, masks_out: Path) -> None:
@@ -255,7 +276,8 @@ def _finish_outputs(stage: Path, run: SessionRun, seq: Sequence, fruits: FruitTa
     if len(fruits) == 0:
         log.warning("%s: no fruit was found in any frame; writing an empty map", seq.root)
     with run.timer("outputs"):
-        write_map_products(stage, MapProducts(points, colors, labels, run.poses, list(seq.stems), fruits))
+        write_map_products(stage, MapProducts(points, colors, labels, run.poses, list(seq.stems), fruits,
+                                              {"far_points": run.far_points.astype(np.float32)}))
         (stage / "config.yaml").write_text(dump_yaml(cfg))
         if picture:
             from .io import write_png
@@ -312,15 +334,12 @@ def _initial_alignment(ref_points: np.ndarray, seq: Sequence, cfg: Config, ref_T
         return ref_T0.copy(), {"method": "same_start"}
     from .alignment import global_register, stable_mask
 
-    d = cfg.dataset
-    odo = _make_odometry(cfg, np.eye(4))
+    odo, icp_max_m, _ = _make_odometry(cfg, np.eye(4), gate_only=True)
     clouds = []
     for i in range(min(a.global_frames, len(seq))):
-        depth = seq.read_depth(i)
-        pts, _, _ = depth_to_points(depth, seq.camera.K, seq.camera.T_base_from_cam, d.image_stride,
-                                    d.depth_min_m, d.depth_max_m)
+        pts, _, _, gate = frame_points(seq.read_depth(i), seq.camera, cfg, i, icp_max_m)
         res = odo.register_frame(pts)
-        clouds.append(transform(res.T_world_from_base, pts))
+        clouds.append(transform(res.T_world_from_base, pts[gate]))
     src = np.concatenate(clouds) if clouds else np.zeros((0, 3))
     margin = 0.1  # the bands of the two sessions differ by the start offset's tilt
     src = src[stable_mask(src, a.up_axis, a.stable_min_m - margin, a.stable_max_m + margin)]
@@ -377,17 +396,27 @@ def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrit
     _refuse_inside(seq.root, Path(out))
     a = cfg.alignment
     T_ref_from_cur, align_info = _initial_alignment(ref.points, seq, cfg, ref.poses[0] if len(ref.poses) else np.eye(4))
-    stable = ref.points[stable_mask(ref.points, a.up_axis, a.stable_min_m, a.stable_max_m)]
+    # Static anchors (Sec. III-D): the reference's points in the stable band, without its fruits (they grow and
+    # move), and the structure it registered beyond the fruit gate (floor, pipes, the next row).
+    near = ref.points[stable_mask(ref.points, a.up_axis, a.stable_min_m, a.stable_max_m) & (ref.labels == 0)]
+    far = ref.far_points[stable_mask(ref.far_points, a.up_axis, a.stable_min_m, a.stable_max_m)]
+    stable = np.concatenate([near, far])
+    gate_only = len(ref.far_points) == 0  # the reference holds nothing beyond the gate: register within it
     ref_tree = cKDTree(ref.points)
+
+    from .odometry import icp_voxel_sizes_m
+
+    tolerance_m = 3.0 * icp_voxel_sizes_m(cfg, gate_only)[1]
+    align_info["static_points"] = {"near": len(near), "far": len(far)}
 
     def first_frame_check(points_world):
         align_info["first_frame_fitness"] = round(check_alignment(
-            points_world, ref_tree, 3 * cfg.odometry.frame_voxel_size_m, a.min_fitness, seq.root), 4)
+            points_world, ref_tree, tolerance_m, a.min_fitness, seq.root), 4)
 
     assoc = make_associator(cfg, ref)
     with atomic_output_dir(out, overwrite) as stage:
         run = run_session(seq, stage / "masks", cfg, assoc, T_ref_from_cur, static_points_world=stable,
-                          progress=progress, on_first_frame=first_frame_check)
+                          progress=progress, on_first_frame=first_frame_check, gate_only=gate_only)
         with run.timer("finalize"):
             res = assoc.finish()
             _relabel_outputs(run, res.lut, seq, stage / "masks")

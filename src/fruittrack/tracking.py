@@ -27,6 +27,7 @@ class FrameObservations:
     touches_border: np.ndarray  # (K,) bool: box touches the image border (partial view)
     T_world_from_base: np.ndarray | None = None  # (4,4) pose of the frame
     colors_rgb: np.ndarray | None = None  # (K,3) mean colour of each mask
+    windows: list | None = None  # K (rows, cols) slices: each mask's bounding window
 
     def __len__(self) -> int:
         return len(self.centroids_world)

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..errors import ConfigError, InputError
 from ..io import Frame, read_label_png
-from .base import Detections, boxes_from_masks
+from .base import Detections, boxes_from_windows, mask_windows
 
 log = logging.getLogger(__name__)
 
@@ -154,7 +154,8 @@ class DetectorEmulator:
         if not masks:
             return Detections.empty(H, W)
         masks_a = np.stack(masks)
-        boxes = boxes_from_masks(masks_a)
+        windows = mask_windows(masks_a)
+        boxes = boxes_from_windows(windows)
         if self.jitter > 0:
             boxes = boxes + rng.normal(0, self.jitter, size=boxes.shape).astype(np.float32)
             boxes[:, 0] = np.clip(boxes[:, 0], 0, W - 1)
@@ -164,4 +165,4 @@ class DetectorEmulator:
         log.debug("%s: %d fruit(s) >= %d px, %d detected, %d false positive(s)", frame.stem, len(ids), self.min_px,
                   n_true, len(masks) - n_true)
         return Detections(masks_a, boxes.astype(np.float32), np.asarray(scores, np.float32),
-                          np.zeros(len(masks), np.int32), dict(self.class_names))
+                          np.zeros(len(masks), np.int32), dict(self.class_names), windows)
