@@ -21,7 +21,6 @@ segmentation:
     max_det: 300
     threads: 2
     classes: []
-    prefetch_frames: 2
     mask_mode: polygon
   emulator:
     recall: 0.5

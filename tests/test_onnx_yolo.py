@@ -422,35 +422,7 @@ def test_bad_input_size(tmp_path):
         YoloOnnxSegmenter(make_model(tmp_path / "d.onnx", out, input_shape=(4, 3, 640, 640)))
 
 
-# --------------------------------------------------------------------------------------------- stream, factory
-
-
-def test_segment_stream_matches_calls_and_propagates_errors(tmp_path):
-    path = make_model(tmp_path / "m.onnx", {"output0": v8_pred([(300, 300, 40, 40, 0, 0.9, [1.0])]),
-                                            "output1": ones_protos()})
-    seg = YoloOnnxSegmenter(path)
-    frames = [frame(480, 640, fill=i) for i in range(5)]
-    got = list(seg.segment_stream(iter(frames), prefetch=2))
-    assert [f.rgb[0, 0, 0] for f, _ in got] == list(range(5))
-    ref = seg(frames[0])
-    for _, d in got:
-        assert np.array_equal(d.masks, ref.masks) and np.allclose(d.boxes_xyxy, ref.boxes_xyxy)
-    assert len(list(seg.segment_stream(iter(frames), prefetch=0))) == 5
-
-    def failing():
-        yield frames[0]
-        yield frames[1]
-        raise InputError("rgb/000002.png", "unreadable image")
-
-    seen = []
-    with pytest.raises(InputError, match="000002"):
-        for f, _ in seg.segment_stream(failing(), prefetch=2):
-            seen.append(f)
-    assert len(seen) == 2
-    # stopping early does not hang
-    stream = seg.segment_stream(iter(frames * 10), prefetch=2)
-    next(stream)
-    stream.close()
+# --------------------------------------------------------------------------------------------- factory
 
 
 def test_factory_builds_the_onnx_segmenter(tmp_path):
@@ -527,13 +499,3 @@ def test_real_model_finds_annotated_apples_at_default_conf():
     det = seg(read_rgb(seq / "rgb" / "000000.png"))
     found = (_iou(gt, det.boxes_xyxy.astype(float)).max(axis=1) >= 0.5).sum()
     assert found / len(gt) >= 0.85, f"found {found} of {len(gt)}"
-
-
-@needs_shared
-def test_real_model_stream_equals_calls(apple_ultralytics_settings):
-    from fruittrack.io import Sequence
-
-    seq = Sequence(ORCHARD / "t121804")
-    (f, d), = list(apple_ultralytics_settings.segment_stream(iter(seq), prefetch=2))
-    ref = apple_ultralytics_settings(f)
-    assert np.array_equal(d.masks, ref.masks) and np.allclose(d.boxes_xyxy, ref.boxes_xyxy)

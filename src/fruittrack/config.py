@@ -56,8 +56,6 @@ class OnnxConfig:
     threads: int = 2
     # Class names to keep; empty keeps every class (the reference keeps every detection).
     classes: list = field(default_factory=list)
-    # Read and preprocess the next frames in a background thread while the model runs (0: off).
-    prefetch_frames: int = 2
     # polygon: Ultralytics' masks.xy polygons filled at the image resolution (what the reference code uses);
     # input: its mask bitmaps (masks.data) resized to the image; native: its retina_masks=True path.
     mask_mode: Literal["polygon", "input", "native"] = "polygon"

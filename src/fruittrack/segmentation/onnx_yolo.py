@@ -47,20 +47,18 @@ Decoding contract (Ultralytics 8.4; see docs/onnx.md):
   clipped to the image.
 
 Throughput: :meth:`YoloOnnxSegmenter.preprocess` (letterbox) and :meth:`YoloOnnxSegmenter.infer` (onnxruntime +
-decoding) can run in different threads; :meth:`YoloOnnxSegmenter.segment_stream` reads and letterboxes the next
-frames in a background thread while the model runs on the current one.
+decoding) can run in different threads; the pipeline reads and segments the next frames in a background thread
+(``dataset.prefetch_frames``) while the current one is registered and mapped.
 """
 
 from __future__ import annotations
 
 import ast
 import logging
-import queue
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -364,8 +362,8 @@ class YoloOnnxSegmenter:
     ``retina_masks=True``); see the module docstring.
 
     Stages, for callers that overlap them: :meth:`preprocess` (RGB -> tensor, letterbox), :meth:`infer` (= :meth:`run`
-    + :meth:`postprocess`); ``__call__`` does both; :meth:`segment_stream` prefetches in a thread. ``last_timing``
-    holds the milliseconds of each stage of the latest frame.
+    + :meth:`postprocess`); ``__call__`` does both. ``last_timing`` holds the milliseconds of each stage of the
+    latest frame.
     """
 
     def __init__(self, model_path: str | Path | None, conf_threshold: float = 0.5, iou_threshold: float = 0.7,
@@ -669,71 +667,6 @@ class YoloOnnxSegmenter:
         tensor, lb = self.preprocess(rgb)
         self.last_timing = {"preprocess_ms": (time.perf_counter() - t0) * 1e3}
         return self.infer(tensor, lb)
-
-    def segment_stream(self, frames: Iterable[Frame], prefetch: int = 2) -> Iterator[tuple[Frame, Detections]]:
-        """Yield ``(frame, detections)`` in order; a background thread pulls the next ``prefetch`` frames from
-        ``frames`` (reading them, if it is a lazy Sequence) and letterboxes them while the model runs.
-
-        An exception raised while reading a frame is re-raised here, after the frames before it were yielded.
-        ``prefetch <= 0`` runs everything in the calling thread.
-        """
-        if prefetch <= 0:
-            for frame in frames:
-                yield frame, self(frame)
-            return
-        q: queue.Queue = queue.Queue(maxsize=prefetch)
-        stop = threading.Event()
-
-        def put(item) -> bool:
-            while not stop.is_set():
-                try:
-                    q.put(item, timeout=0.05)
-                    return True
-                except queue.Full:
-                    continue
-            return False
-
-        def worker() -> None:
-            try:
-                for frame in frames:
-                    if stop.is_set():
-                        return
-                    t0 = time.perf_counter()
-                    tensor, lb = self.preprocess(frame.rgb)
-                    if not put((frame, tensor, lb, (time.perf_counter() - t0) * 1e3)):
-                        return
-                put(_END)
-            except BaseException as e:  # handed to the consumer
-                put(_Failure(e))
-
-        thread = threading.Thread(target=worker, name="fruittrack-onnx-prefetch", daemon=True)
-        thread.start()
-        try:
-            while True:
-                item = q.get()
-                if item is _END:
-                    break
-                if isinstance(item, _Failure):
-                    raise item.error
-                frame, tensor, lb, pre_ms = item
-                self.last_timing = {"preprocess_ms": pre_ms}
-                yield frame, self.infer(tensor, lb)
-        finally:
-            stop.set()
-            while True:
-                try:
-                    q.get_nowait()
-                except queue.Empty:
-                    break
-            thread.join(timeout=5.0)
-
-
-class _Failure:
-    def __init__(self, error: BaseException):
-        self.error = error
-
-
-_END = object()
 
 
 def _xywh2xyxy(xywh: np.ndarray) -> np.ndarray:
