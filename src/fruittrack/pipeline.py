@@ -323,27 +323,29 @@ def _refuse_inside(seq_root: Path, out: Path) -> None:
 # ------------------------------------------------------------------------------------------------ associate
 
 
-def _initial_alignment(ref_points: np.ndarray, seq: Sequence, cfg: Config, ref_T0: np.ndarray) -> tuple[np.ndarray, dict]:
+def _initial_alignment(stable_world: np.ndarray, gate_only: bool, seq: Sequence, cfg: Config,
+                       ref_T0: np.ndarray) -> tuple[np.ndarray, dict]:
     """T_ref_from_cur: the pose of the current session's world frame in the reference world frame.
 
     Default: the paper's assumption that both sessions start at the same pose. With global registration, the
-    current session's first frames are mapped on their own and registered to the stable reference features.
+    current session's first frames are mapped on their own and registered to the reference's static points
+    ``stable_world`` (the stable band, see :func:`run_associate`).
     """
     a = cfg.alignment
     if not a.global_registration:
         return ref_T0.copy(), {"method": "same_start"}
     from .alignment import global_register, stable_mask
 
-    odo, icp_max_m, _ = _make_odometry(cfg, np.eye(4), gate_only=True)
+    odo, icp_max_m, _ = _make_odometry(cfg, np.eye(4), gate_only)
     clouds = []
     for i in range(min(a.global_frames, len(seq))):
-        pts, _, _, gate = frame_points(seq.read_depth(i), seq.camera, cfg, i, icp_max_m)
+        pts, _, _, _ = frame_points(seq.read_depth(i), seq.camera, cfg, i, icp_max_m)
         res = odo.register_frame(pts)
-        clouds.append(transform(res.T_world_from_base, pts[gate]))
+        clouds.append(transform(res.T_world_from_base, pts))
     src = np.concatenate(clouds) if clouds else np.zeros((0, 3))
     margin = 0.1  # the bands of the two sessions differ by the start offset's tilt
     src = src[stable_mask(src, a.up_axis, a.stable_min_m - margin, a.stable_max_m + margin)]
-    tgt = ref_points[stable_mask(ref_points, a.up_axis, a.stable_min_m, a.stable_max_m)]
+    tgt = stable_world
     res = global_register(src, tgt, voxel_size_m=a.global_voxel_size_m, max_iterations=a.ransac_max_iterations,
                           confidence=a.ransac_confidence, min_fitness=a.min_fitness, max_rmse_m=a.max_rmse_m,
                           seed=cfg.seed, max_ambiguity=a.max_ambiguity)
@@ -395,13 +397,14 @@ def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrit
     seq = _open_sequence(Path(cur_dir), cfg)
     _refuse_inside(seq.root, Path(out))
     a = cfg.alignment
-    T_ref_from_cur, align_info = _initial_alignment(ref.points, seq, cfg, ref.poses[0] if len(ref.poses) else np.eye(4))
     # Static anchors (Sec. III-D): the reference's points in the stable band, without its fruits (they grow and
     # move), and the structure it registered beyond the fruit gate (floor, pipes, the next row).
     near = ref.points[stable_mask(ref.points, a.up_axis, a.stable_min_m, a.stable_max_m) & (ref.labels == 0)]
     far = ref.far_points[stable_mask(ref.far_points, a.up_axis, a.stable_min_m, a.stable_max_m)]
     stable = np.concatenate([near, far])
     gate_only = len(ref.far_points) == 0  # the reference holds nothing beyond the gate: register within it
+    T_ref_from_cur, align_info = _initial_alignment(stable, gate_only, seq, cfg,
+                                                    ref.poses[0] if len(ref.poses) else np.eye(4))
     ref_tree = cKDTree(ref.points)
 
     from .odometry import icp_voxel_sizes_m
