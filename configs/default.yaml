@@ -44,6 +44,7 @@ odometry:
   mode: icp
   residual: point_to_plane
   depth_max_m: 2.0
+  image_stride: 8
   voxel_size_m: null
   frame_voxel_size_m: null
   max_points_per_voxel: 5

@@ -10,6 +10,7 @@ import pytest
 
 from fruittrack.cli import main
 from fruittrack.config import load_config
+from fruittrack.errors import ConfigError
 from fruittrack.io import Sequence
 from fruittrack.outputs import read_map_output
 from fruittrack.pipeline import run_map
@@ -204,3 +205,16 @@ def test_prefetched_keeps_order_propagates_errors_and_stops_early():
     stream = prefetched(load, 1000, 2)
     assert next(stream) == 0
     stream.close()  # shuts the worker down
+
+
+def test_denser_map_stride_keeps_the_icp_points(mapped, tmp_path):
+    """dataset.image_stride 4 densifies the labelled map; the ICP keeps odometry.image_stride (8): the same points,
+    so the same poses to the last bit, and more of the map's 1 cm voxels filled."""
+    seq_dir, out, _ = mapped
+    dense = tmp_path / "dense"
+    run_map(seq_dir, dense, load_config(None, ["dataset.image_stride=4"]))
+    assert (dense / "poses.txt").read_bytes() == (out / "poses.txt").read_bytes()
+    n8, n4 = len(read_map_output(out).points), len(read_map_output(dense).points)
+    assert 1.1 * n8 < n4
+    with pytest.raises(ConfigError, match="image_stride"):
+        run_map(seq_dir, tmp_path / "bad", load_config(None, ["dataset.image_stride=0"]))

@@ -130,6 +130,10 @@ class OdometryConfig:
     # this set to the fruit gate) `associate` uses the fruit gate only, as current points without a reference
     # counterpart would lock in the start offset.
     depth_max_m: float = 2.0
+    # Pixel stride of the points the ICP registers (at least dataset.image_stride; a denser map stride keeps this
+    # one for the ICP). The ICP thins the frame to 1-3 cm voxels anyway: at 8 (the reference's paper setting) a 1 cm
+    # voxel still gets a pixel up to ~0.8 m, and denser pixels cost time without improving the pose.
+    image_stride: int = 8
     # None: the reference's rule on the ICP's depth range, voxel_size = depth_max / 100 (0.02 m at 2 m), frame
     # downsampling 1.5 voxels (the reference at depth_max 1.0 m: 0.01 / 0.015).
     voxel_size_m: Optional[float] = None

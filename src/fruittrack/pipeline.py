@@ -15,7 +15,7 @@ from typing import Callable
 import numpy as np
 
 from .config import Config, dump_yaml
-from .errors import AlignmentError, InputError
+from .errors import AlignmentError, ConfigError, InputError
 from .geometry import depth_to_points, invert, stride_offset, transform
 from .instances import observe_instances, paint_labels
 from .io import Sequence, atomic_output_dir, read_label_png, write_label_png
@@ -138,14 +138,22 @@ def _make_odometry(cfg: Config, T_init: np.ndarray, gate_only: bool):
             icp_voxel_sizes_m(cfg, gate_only)[0])
 
 
-def frame_points(depth_m: np.ndarray, cam, cfg: Config, frame: int, depth_max_m: float):
-    """``points_base (N,3)``, ``v``, ``u`` of one frame's sampled pixels with depth in (depth_min_m, depth_max_m),
-    and the mask ``(N,)`` of those inside the fruit gate (``dataset.depth_max_m``), which alone enter the map."""
+def frame_points(depth_m: np.ndarray, cam, cfg: Config, frame: int, depth_max_m: float, stride: int | None = None):
+    """``points_base (N,3)``, ``v``, ``u`` of one frame's pixels every ``stride`` (default ``dataset.image_stride``)
+    with depth in (depth_min_m, depth_max_m), and the mask ``(N,)`` of those inside the fruit gate
+    (``dataset.depth_max_m``), which alone enter the map."""
     d = cfg.dataset
-    offset = stride_offset(frame, d.image_stride) if d.stride_jitter else (0, 0)
-    pts, vs, us = depth_to_points(depth_m, cam.K, cam.T_base_from_cam, d.image_stride, d.depth_min_m, depth_max_m,
-                                  offset)
+    stride = d.image_stride if stride is None else stride
+    if stride < 1:
+        raise ConfigError(f"dataset.image_stride and odometry.image_stride must be at least 1, got {stride}")
+    offset = stride_offset(frame, stride) if d.stride_jitter else (0, 0)
+    pts, vs, us = depth_to_points(depth_m, cam.K, cam.T_base_from_cam, stride, d.depth_min_m, depth_max_m, offset)
     return pts, vs, us, depth_m[vs, us] < d.depth_max_m
+
+
+def icp_stride(cfg: Config) -> int:
+    """Pixel stride of the ICP's points: ``odometry.image_stride``, never denser than the map's."""
+    return max(cfg.dataset.image_stride, cfg.odometry.image_stride)
 
 
 def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_from_base0: np.ndarray,
@@ -168,8 +176,9 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
         if seq.poses is None:
             raise InputError(seq.root / "poses.txt", "missing; odometry.mode 'given' needs one pose per frame")
         T_align = T_world_from_base0 @ invert(seq.poses[0])
-        odometry, icp_max_m, icp_voxel_m = None, d.depth_max_m, cfg.mapping.voxel_size_m
+        odometry, icp_max_m, icp_voxel_m, stride_icp = None, d.depth_max_m, cfg.mapping.voxel_size_m, d.image_stride
     else:
+        stride_icp = icp_stride(cfg)
         from .odometry import make_feature_motion
 
         odometry, icp_max_m, icp_voxel_m = _make_odometry(cfg, T_world_from_base0, gate_only)
@@ -194,7 +203,7 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
 
     for i, (frame, det) in enumerate(prefetched(load, n, d.prefetch_frames, timer)):
         with timer("points"):
-            pts_base, vs, us, gate = frame_points(frame.depth_m, cam, cfg, i, icp_max_m)
+            pts_base, vs, us, gate = frame_points(frame.depth_m, cam, cfg, i, icp_max_m, stride_icp)
         with timer("odometry"):
             if given:
                 T = T_align @ seq.poses[i]
@@ -211,7 +220,11 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
             with timer("mapping"):
                 far = transform(T, pts_base[~gate])
                 far_map.integrate(far, np.zeros((len(far), 3), np.uint8), np.zeros(len(far), np.int64))
-        pts_base, vs, us = pts_base[gate], vs[gate], us[gate]
+        if stride_icp == d.image_stride:
+            pts_base, vs, us = pts_base[gate], vs[gate], us[gate]
+        else:  # a denser map than the ICP's points
+            with timer("points"):
+                pts_base, vs, us, _ = frame_points(frame.depth_m, cam, cfg, i, d.depth_max_m)
         if i == 0 and on_first_frame is not None:
             on_first_frame(transform(T, pts_base))
         with timer("tracking"):
@@ -339,7 +352,7 @@ def _initial_alignment(stable_world: np.ndarray, gate_only: bool, seq: Sequence,
     odo, icp_max_m, _ = _make_odometry(cfg, np.eye(4), gate_only)
     clouds = []
     for i in range(min(a.global_frames, len(seq))):
-        pts, _, _, _ = frame_points(seq.read_depth(i), seq.camera, cfg, i, icp_max_m)
+        pts, _, _, _ = frame_points(seq.read_depth(i), seq.camera, cfg, i, icp_max_m, icp_stride(cfg))
         res = odo.register_frame(pts)
         clouds.append(transform(res.T_world_from_base, pts))
     src = np.concatenate(clouds) if clouds else np.zeros((0, 3))
