@@ -593,15 +593,7 @@ def run_all(args, log) -> dict:
             log(f"timing: {stage} with {seg}")
             r = run_subprocess_worker("timed", spec)
             timing.append({"stage": stage, "segmenter": seg, "label": label, **r})
-    scaling = []
-    long_seq = Path(long_spec["dir"]) / "session_0"
-    for L in S["scaling_lengths_m"]:
-        n = default_frames(L)
-        spec = {"kind": "map", "seq": str(long_seq), "out": str(runs_dir / f"scale_{L:g}m"),
-                "sets": ["segmentation.method=emulator", f"dataset.max_frames={n}"]}
-        log(f"scaling: map of {L:g} m ({n} frames)")
-        r = run_subprocess_worker("timed", spec)
-        scaling.append({"row_length_m": L, "frames": n, **r})
+    scaling = scaling_phase(S, Path(long_spec["dir"]) / "session_0", runs_dir, log)
     info["phases_s"]["timing_and_scaling"] = round(time.perf_counter() - t0, 1)
 
     # ---- ground-truth displacement (Table V)
@@ -610,6 +602,19 @@ def run_all(args, log) -> dict:
     info["wall_s"] = round(time.perf_counter() - t_all, 1)
     info["library_changed_during_run"] = library_state()["src_hash"] != S["src_hash"]
     return {"info": info, "runs": list(runs.values()), "timing": timing, "scaling": scaling, "gt_displacement": gt_disp}
+
+
+def scaling_phase(S: dict, long_seq: Path, runs_dir: Path, log) -> list:
+    """``map`` of the first 5, 10, 20, 30 m (full mode) of the long row, one fresh subprocess at a time."""
+    scaling = []
+    for L in S["scaling_lengths_m"]:
+        n = default_frames(L)
+        spec = {"kind": "map", "seq": str(long_seq), "out": str(runs_dir / f"scale_{L:g}m"),
+                "sets": ["segmentation.method=emulator", f"dataset.max_frames={n}"]}
+        log(f"scaling: map of {L:g} m ({n} frames)")
+        r = run_subprocess_worker("timed", spec)
+        scaling.append({"row_length_m": L, "frames": n, **r})
+    return scaling
 
 
 def timed_worker(spec: dict) -> dict:
@@ -1006,16 +1011,21 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
                    "Reference code (anchor)"], rows)
     L.append("")
 
-    # ---- memory and scaling
-    L += ["## Memory and time against row length", "",
-          f"`map` (emulator, Centers3d default) on the first frames of one {S['long_row_m']:g} m session, one fresh "
+    L += render_scaling(R["scaling"], S["long_row_m"])
+    return "\n".join(L) + "\n"
+
+
+def render_scaling(scaling: list, long_row_m: float) -> list:
+    """The markdown lines of the memory-and-scaling table."""
+    L = ["## Memory and time against row length", "",
+          f"`map` (emulator, Centers3d default) on the first frames of one {long_row_m:g} m session, one fresh "
           "subprocess per run, one at a time: peak RSS is that run's. Marginal (CPU) ms/frame is the loop time "
           "(the process's CPU time) added by the frames beyond the previous length divided by their number: it stays "
           "flat when the per-frame cost does not grow with the map; CPU time is the steadier of the two on a shared "
           "machine.", ""]
     rows = []
     prev = None
-    for r in R["scaling"]:
+    for r in scaling:
         sm = r["summary"]
         marg = marg_cpu = "-"
         if prev is not None:
@@ -1033,7 +1043,7 @@ def render_markdown(R: dict, T: dict, C: list) -> str:
     L += md_table(["Row [m]", "Frames", "Hz", "ms/frame", "Marginal ms/frame", "CPU ms/frame", "Marginal CPU ms/frame", "odometry [ms]", "tracking [ms]",
                    "mapping [ms]", "Fruits", "Map points", "RSS after import [MB]", "Peak RSS [MB]"], rows)
     L.append("")
-    return "\n".join(L) + "\n"
+    return L
 
 
 # ------------------------------------------------------------------------------------------------ main
@@ -1050,6 +1060,8 @@ def main() -> None:
                     help="import src/fruittrack directly instead of a snapshot taken at the start")
     ap.add_argument("--render", default=None, metavar="JSON",
                     help="only re-render the markdown (and tables) of an existing results .json")
+    ap.add_argument("--scaling-only", action="store_true",
+                    help="only the memory-and-time-against-row-length runs; appended to results/scaling.json")
     ap.add_argument("--_timed", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._timed is not None:
@@ -1074,6 +1086,23 @@ def main() -> None:
         return
     lib = None if args.live_library else snapshot_library()
     import fruittrack
+
+    if args.scaling_only:
+        from common import record
+
+        S = mode_settings(args)
+        long_spec = sim_spec(None, 0, S["long_row_m"], 1, None)
+        task_simulate(long_spec)
+        runs_dir = BASE / "runs" / f"{S['mode']}_scaling"
+        runs_dir.mkdir(parents=True, exist_ok=True)
+        load = os.getloadavg()
+        scaling = scaling_phase(S, Path(long_spec["dir"]) / "session_0", runs_dir, log)
+        shutil.rmtree(runs_dir, ignore_errors=True)
+        md = "\n".join(render_scaling(scaling, S["long_row_m"]))
+        path = record("scaling", {"benchmark": "scaling", "mode": S["mode"], "load_average_start": load,
+                                  "src_hash": library_state()["src_hash"], "runs": scaling})
+        print(md + f"\nload average at the start {load[0]:.2f}; recorded in {path}")
+        return
 
     log(f"fruittrack from {Path(fruittrack.__file__).parent}")
     R = run_all(args, log)
