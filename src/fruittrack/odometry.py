@@ -512,7 +512,6 @@ class Odometry:
             raise ConfigError("map_frame_voxel_size_m must be positive")
         self.knn = int(knn)
         self.nn_tolerance_m = 0.2 * self.voxel_size_m if nn_tolerance_m is None else float(nn_tolerance_m)
-        self.knn_recent = int(knn)
         self.rebuild_fraction = float(rebuild_fraction)
         self.workers = int(workers)
         self._key_limit_m = 0.5 * _KEY_LIMIT * min(self.voxel_size_m, self.frame_voxel_size_m,
@@ -753,12 +752,11 @@ class Odometry:
         parts = []
         D = np.full(len(Q), ub)
         for tr in trees:
-            k_req = self.knn_recent if tr is self._recent else self.knn
-            k = min(k_req, tr.n)
+            k = min(self.knn, tr.n)
             d, i = tr.tree.query(Q, k=k, distance_upper_bound=ub, workers=self.workers)
             if k == 1:
                 d, i = d[:, None], i[:, None]
-            if k == k_req:  # else the tree returned all its points within ub: nothing of it is left beyond D = ub
+            if k == self.knn:  # else the tree returned all its points within ub: nothing of it is left beyond D = ub
                 np.minimum(D, d[:, -1], out=D)
             c = tr.data[i]  # (m, k, 6): point and normal
             if tr.serials is None:  # static points: those within the radius of the current position

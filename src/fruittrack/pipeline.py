@@ -20,7 +20,7 @@ from .geometry import depth_to_points, invert, stride_offset, transform
 from .instances import observe_instances, paint_labels
 from .io import Sequence, atomic_output_dir, read_label_png, write_label_png
 from .mapping import VoxelLabelMap, apply_lut
-from .tracking import ripeness_hue_deg
+from .tracking import median_hue_deg
 from .outputs import FruitTable, MapProducts, read_map_output, write_map_products
 
 log = logging.getLogger(__name__)
@@ -265,8 +265,7 @@ def _fruit_table(groups: dict) -> FruitTable:
     rows, hues = [], []
     for fid in ids:
         tracks = groups[fid]
-        cols = [c for t in tracks for c in t.colors]
-        hues.append(ripeness_hue_deg(np.median(np.asarray(cols), axis=0)) if cols else float("nan"))
+        hues.append(median_hue_deg([c for t in tracks for c in t.colors]))
         obs = np.concatenate([np.asarray(t.observations) for t in tracks])
         diam = np.concatenate([np.asarray(t.diameters) for t in tracks])
         full = np.concatenate([np.asarray(t.complete_view) for t in tracks])

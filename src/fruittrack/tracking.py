@@ -49,6 +49,11 @@ def ripeness_hue_deg(rgb: np.ndarray) -> float:
     return float(h - 360.0 if h > 300.0 else h)
 
 
+def median_hue_deg(colors: list) -> float:
+    """:func:`ripeness_hue_deg` of the per-channel median of observed mask colours (NaN when there are none)."""
+    return ripeness_hue_deg(np.median(np.asarray(colors), axis=0)) if len(colors) else float("nan")
+
+
 def greedy_one_to_one(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
     """Pairs (row, col) with cost <= gate, taken in increasing cost, each row and column at most once.
 
@@ -97,10 +102,8 @@ class Track:
         return np.median(np.asarray(self.observations), axis=0)
 
     def hue_deg(self) -> float:
-        """Ripeness hue of the fruit (see :func:`ripeness_hue_deg`), from the median of its observed colours."""
-        if not self.colors:
-            return float("nan")
-        return ripeness_hue_deg(np.median(np.asarray(self.colors), axis=0))
+        """Ripeness hue of the fruit, from the median of its observed colours (:func:`median_hue_deg`)."""
+        return median_hue_deg(self.colors)
 
     def diameter(self) -> float:
         d = np.asarray(self.diameters, dtype=np.float64)
