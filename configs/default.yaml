@@ -178,7 +178,7 @@ input:
   start_frame: 0
   frame_step: 1
   sync_tolerance_s: 0.02
-  pairing: closest_first
+  pairing: in_order
   tum_camera: null
   rgb_topic: null
   depth_topic: null

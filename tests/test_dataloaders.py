@@ -92,7 +92,7 @@ def test_tum_native_pairs_as_associate_py():
     td, _ = read_tum_list(root / "depth.txt")
     ref = _associate_py({t: 0 for t in tr}, {t: 0 for t in td}, 0.0, 0.02)
     assert [(tr[i], td[j]) for i, j in associate(tr, td, 0.02)] == ref
-    seq = open_sequence(root)
+    seq = open_sequence(root, pairing="closest_first")
     assert len(seq) == len(ref) == 32
     assert seq.camera.depth_scale == 5000 and seq.camera.K[0, 0] == 517.3
 
@@ -101,8 +101,8 @@ def test_tum_native_pairs_as_associate_py():
 @pytest.mark.skipif(not (DATA / "tum_fr1_xyz_native").is_dir() or not (DATA / "tum_fr1_xyz").is_dir(),
                     reason="../shared/data/tum_fr1_xyz(_native) is absent")
 def test_tum_native_maps_like_converted_folder(tmp_path):
-    """The converted copy paired each colour frame, in order, with the nearest free depth frame (in_order)."""
-    native = open_sequence(DATA / "tum_fr1_xyz_native", pairing="in_order")
+    """The converted copy paired each colour frame, in order, with the nearest free depth frame (the default)."""
+    native = open_sequence(DATA / "tum_fr1_xyz_native")
     conv = open_sequence(DATA / "tum_fr1_xyz")
     assert native.stems == conv.stems and len(conv) == 35
     assert np.array_equal(native.camera.K, conv.camera.K) and native.camera.depth_scale == conv.camera.depth_scale
@@ -111,7 +111,7 @@ def test_tum_native_maps_like_converted_folder(tmp_path):
         assert np.array_equal(native.read_depth(i), conv.read_depth(i))
         assert np.array_equal(native.read_rgb(i), conv.read_rgb(i))
     opts = ["--segmenter", "color", "--max-frames", "8", "--set", "dataset.depth_max_m=4"]
-    a = _map(DATA / "tum_fr1_xyz_native", tmp_path / "native", *opts, "--set", "input.pairing=in_order")
+    a = _map(DATA / "tum_fr1_xyz_native", tmp_path / "native", *opts)
     b = _map(DATA / "tum_fr1_xyz", tmp_path / "conv", *opts)
     _same_map(a, b)
 

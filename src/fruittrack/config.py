@@ -442,9 +442,11 @@ class InputConfig:
     # Colour/depth pairing (and ground truth for TUM) by nearest timestamp, one to one; TUM's associate.py uses
     # 0.02 s (the Kinect's depth and colour are ~1/60 s apart at most when the streams run at 30 Hz).
     sync_tolerance_s: float = 0.02
-    # closest_first: the closest pairs first (TUM's associate.py); in_order: each colour frame in time order takes
-    # the nearest depth frame not yet taken (a streaming rule; the converted TUM copy of the test data uses it).
-    pairing: Literal["closest_first", "in_order"] = "closest_first"
+    # in_order: each colour frame in time order takes the nearest depth frame not yet taken, as a reader of a live
+    # stream or a bag must (it cannot look ahead), and it keeps more frames (TUM fr1/xyz's first 37: 35 pairs);
+    # closest_first: the closest pairs of the whole recording first, TUM's associate.py (32 pairs there), for
+    # comparing with figures computed on associate.py's output.
+    pairing: Literal["in_order", "closest_first"] = "in_order"
     # TUM camera: fr1, fr2, fr3 (the benchmark's published intrinsics); None: params.yaml in the folder if present,
     # else guessed from the folder name (freiburg1/fr1 ...).
     tum_camera: Optional[Literal["fr1", "fr2", "fr3"]] = None

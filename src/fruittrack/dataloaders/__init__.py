@@ -39,7 +39,7 @@ def guess_format(path: str | Path) -> str:
 
 def open_sequence(path: str | Path, format: str | None = None, *, depth_scale: float | None = None,
                   max_frames: int = -1, start: int = 0, step: int = 1, tolerance_s: float = 0.02,
-                  pairing: str = "closest_first", tum_camera: str | None = None, rgb_topic: str | None = None,
+                  pairing: str = "in_order", tum_camera: str | None = None, rgb_topic: str | None = None,
                   depth_topic: str | None = None, info_topic: str | None = None, pose_topic: str | None = None,
                   base_frame: str | None = None, camera_frame: str | None = None) -> SequenceReader:
     """The reader of ``path`` (format guessed when None); frames start, start+step, ... (max_frames of them)."""

@@ -174,7 +174,7 @@ class BagSequence:
     format = "rosbag"
 
     def __init__(self, path: str | Path, depth_scale: float | None = None, selection: FrameSelection = FrameSelection(),
-                 tolerance_s: float = 0.02, pairing: str = "closest_first", rgb_topic: str | None = None,
+                 tolerance_s: float = 0.02, pairing: str = "in_order", rgb_topic: str | None = None,
                  depth_topic: str | None = None, info_topic: str | None = None, pose_topic: str | None = None,
                  base_frame: str | None = None, camera_frame: str | None = None):
         from rosbags.highlevel import AnyReader

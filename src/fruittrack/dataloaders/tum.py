@@ -153,7 +153,7 @@ class TumSequence(Sequence):
     format = "tum"
 
     def __init__(self, root: str | Path, depth_scale: float | None = None, selection: FrameSelection = FrameSelection(),
-                 tolerance_s: float = 0.02, camera_name: str | None = None, pairing: str = "closest_first"):
+                 tolerance_s: float = 0.02, camera_name: str | None = None, pairing: str = "in_order"):
         from ..geometry import invert
 
         self.root = Path(root)
