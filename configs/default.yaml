@@ -5,7 +5,7 @@ dataset:
   depth_min_m: 0.4
   depth_max_m: 1.0
   image_stride: 8
-  stride_jitter: true
+  stride_jitter: false
   depth_scale: null
   max_frames: -1
   noise_sigma_m: 0.0
@@ -58,7 +58,7 @@ odometry:
   min_points: 50
   min_fitness: 0.1
   initial_guess: constant_velocity
-  depth_weighting: false
+  depth_weighting: true
   depth_noise_base_m: 0.001
   depth_noise_quadratic_per_m: 0.0015
   min_eigen_ratio: 0.002
@@ -77,7 +77,8 @@ alignment:
   stable_max_m: 1.2
   up_axis: 2
   bootstrap_m: 1.0
-  bootstrap_max_frames: 150
+  bootstrap_max_m: 3.0
+  bootstrap_max_frames: 900
   search_radius_m: 0.6
   search_yaw_deg: 25.0
   search_step_m: 0.08

@@ -62,9 +62,12 @@ class DatasetConfig:
     depth_max_m: Pos = 1.0
     # Every 8th pixel row and column, as the reference's paper config (config/default.yaml, image_stride 8).
     image_stride: PosInt = 8
-    # Move the stride grid's origin every frame (R2 sequence over the stride cell; geometry.stride_offset). A grid
-    # fixed to the image biases ICP towards zero image motion; off reproduces the reference's fixed grid.
-    stride_jitter: bool = True
+    # Move the stride grid's origin every frame (R2 sequence over the stride cell; geometry.stride_offset). Off
+    # (the authors' fixed grid): since each voxel keeps a random point, not the first in pixel order, the fixed grid
+    # no longer biases the heading, and the moving one does: its offset steps by a near-constant amount each frame,
+    # and with depth-weighted residuals on random simulated rows it drifted 1.2-3.3x more (benchmarks/results/
+    # odometry_scenes.md).
+    stride_jitter: bool = False
     # None: take depth_scale from params.yaml, else 1000 (millimetres), as the reference.
     depth_scale: Optional[Pos] = None
     # -1: all frames.
@@ -198,11 +201,12 @@ class OdometryConfig:
     initial_guess: Literal["constant_velocity", "features"] = "constant_velocity"
     # Weight every residual by the inverse variance of its depth, sigma(z) = base + quadratic * z^2 (structured
     # light, stereo and ToF cameras lose precision with the square of the range; Kinect: ~1.5 mm at 1 m, 2.5 cm at
-    # 4 m, Khoshelham and Elberink 2012); set the two from the sensor's datasheet (only their ratio matters). Off by
-    # default: along a crop row the far points carry the parallax that tells a turn from a sideways move, and
-    # down-weighting them doubled the drift on a simulated row (0.7 % -> 1.5 %); on TUM fr1/xyz it lowers the RPE
-    # (4.8 -> 3.9 mm). Turn it on for scenes with depth all around (rooms, handheld).
-    depth_weighting: bool = False
+    # 4 m, Khoshelham and Elberink 2012); set the two from the sensor's datasheet (only their ratio matters). The
+    # far points (the next row, a wall) carry the parallax that tells a turn from a sideways move, but their noise
+    # and sparse normals bias the turn when they weigh as much as the near ones: on random simulated rows with a
+    # next row within the ICP range the weights cut the worst drift from 4.9 % to 1.2 %, and on TUM fr1/xyz they
+    # lower the RPE (4.8 -> 4.1 mm). Off: every residual weighs the same (KISS-ICP, the authors' code).
+    depth_weighting: bool = True
     depth_noise_base_m: NonNeg = 0.001
     depth_noise_quadratic_per_m: NonNeg = 0.0015
     # Degeneracy (Zhang et al. 2016): directions whose eigenvalue of the ICP's Hessian (rotations scaled by the
@@ -248,9 +252,12 @@ class AlignmentConfig:
     # A later session is registered to the reference by submaps, not frames (registration.py): the first
     # bootstrap_m of travel (at most bootstrap_max_frames frames) is mapped by odometry alone and registered as one
     # submap. A plant spacing is 0.3-0.5 m: a submap must span more than two for the pots and stems to fix the pose
-    # along the row.
+    # along the row. Where it still fits in more than one place (a start offset near a plant spacing, and too few
+    # fruits seen to tell), the submap grows by bootstrap_m up to bootstrap_max_m before the session is refused.
+    # bootstrap_max_frames only bounds a camera that hardly moves (30 s at 30 frames/s).
     bootstrap_m: Pos = 1.0
-    bootstrap_max_frames: PosInt = 150
+    bootstrap_max_m: Pos = 3.0
+    bootstrap_max_frames: PosInt = 900
     # The bootstrap refines the paper's same-start guess and also tries start offsets on the ground plane within
     # search_radius_m and turns within search_yaw_deg (a robot parked elsewhere: up to ~0.5 m and ~20 deg), in
     # steps of about one coarse anchor voxel (4 ICP voxels) and a few degrees; the guess wins among near-equal fits.
@@ -953,6 +960,8 @@ def validate(cfg: Config) -> None:
                                         f"({d.depth_max_m!r}), got {d.depth_min_m!r}")
     need(d.max_frames == -1 or d.max_frames >= 1,
          f"dataset.max_frames: expected -1 (all frames) or at least 1, got {d.max_frames!r}")
+    need(a.bootstrap_m <= a.bootstrap_max_m, f"alignment.bootstrap_m: expected at most alignment.bootstrap_max_m "
+                                             f"({a.bootstrap_max_m!r}), got {a.bootstrap_m!r}")
     need(a.stable_min_m < a.stable_max_m, f"alignment.stable_min_m: expected below alignment.stable_max_m "
                                           f"({a.stable_max_m!r}), got {a.stable_min_m!r}")
     for lo, hi in (("fruit_min_diameter_m", "fruit_max_diameter_m"), ("leaf_min_length_m", "leaf_max_length_m"),

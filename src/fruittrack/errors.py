@@ -33,5 +33,9 @@ class AlignmentError(FruittrackError):
     """Two sessions cannot be aligned with enough confidence."""
 
 
+class AmbiguousAlignmentError(AlignmentError):
+    """The sessions fit in more than one place (a repetitive row); more of the session may tell them apart."""
+
+
 class ModelError(FruittrackError):
     """A segmentation model file is unusable (wrong task, unusable input size, ...)."""

@@ -393,25 +393,31 @@ def anchor_voxel_sizes_m(cfg: Config, gate_only: bool) -> tuple[float, float, fl
     return 4.0 * v, 2.0 * v, v
 
 
-def bootstrap_submap(seq: Sequence, cfg: Config, gate_only: bool) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
-    """The first stretch of a session mapped by odometry alone: ``points_odom (N,3)`` (the ICP's source points of
-    each frame at its pose, in the session's own world frame), ``near (N,)`` (inside the fruit gate: the row
-    itself), the number of frames used (until ``alignment.bootstrap_m`` of travel or ``bootstrap_max_frames``
-    frames) and ``fruit_centroids_odom (K,3)``: every fruit observation of those frames (Sec. III-B), the evidence
-    that tells a plant spacing apart where the static structure repeats."""
+def bootstrap_submaps(seq: Sequence, cfg: Config, gate_only: bool):
+    """The first stretch of a session mapped by odometry alone, yielded each time it has grown by
+    ``alignment.bootstrap_m`` of travel (up to ``bootstrap_max_m``, at most ``bootstrap_max_frames`` frames, and once
+    more at the end of the session): ``(points_odom (N,3), near (N,), frames used, fruit_centroids_odom (K,3))``.
+
+    ``points_odom`` are the ICP's source points of each frame at its pose, in the session's own world frame;
+    ``near`` marks those inside the fruit gate (the row itself); ``fruit_centroids_odom`` is every fruit observation
+    of those frames (Sec. III-B), the evidence that tells a plant spacing apart where the static structure
+    repeats."""
     from .odometry import make_feature_motion
     from .segmentation import make_segmenter
 
     segmenter = make_segmenter(cfg.segmentation, seq)
     d = cfg.dataset
-    fruit_obs = []
-
     a = cfg.alignment
     odo, icp_max_m, _ = _make_odometry(cfg, np.eye(4), gate_only)
     features = make_feature_motion(cfg, seq.camera)
-    clouds, near, travel, last = [], [], 0.0, None
+    clouds, near, fruit_obs, travel, last = [], [], [], 0.0, None
     n = min(len(seq), max(1, a.bootstrap_max_frames))
-    used = 0
+    next_m = a.bootstrap_m
+
+    def submap(used: int):
+        fruits = np.concatenate(fruit_obs) if fruit_obs else np.zeros((0, 3))
+        return np.concatenate(clouds), np.concatenate(near), used, fruits
+
     for i in range(n):
         depth = seq.read_depth(i)
         pts, vs, us, gate = frame_points(depth, seq.camera, cfg, i, icp_max_m, icp_stride(cfg))
@@ -429,13 +435,38 @@ def bootstrap_submap(seq: Sequence, cfg: Config, gate_only: bool) -> tuple[np.nd
         fruit_obs.append(obs.centroids_world.reshape(-1, 3))
         travel += 0.0 if last is None else float(np.linalg.norm(T[:3, 3] - last))
         last = T[:3, 3]
-        used = i + 1
-        if travel >= a.bootstrap_m:
-            break
-    fruits = np.concatenate(fruit_obs) if fruit_obs else np.zeros((0, 3))
-    if not clouds:
-        return np.zeros((0, 3)), np.zeros(0, bool), used, fruits
-    return np.concatenate(clouds), np.concatenate(near), used, fruits
+        if travel >= next_m:
+            yield submap(i + 1)
+            if next_m + 1e-9 >= a.bootstrap_max_m:
+                return
+            next_m = min(next_m + a.bootstrap_m, a.bootstrap_max_m)
+    if clouds:
+        yield submap(n)
+    else:
+        yield np.zeros((0, 3)), np.zeros(0, bool), n, np.zeros((0, 3))
+
+
+def register_bootstrap(seq: Sequence, cfg: Config, gate_only: bool, anchors, T_guess: np.ndarray, ref):
+    """The bootstrap registration (registration.bootstrap) of a growing first submap: where the row repeats and
+    the first ``alignment.bootstrap_m`` fits in more than one place, the submap grows (more plants, more fruits)
+    until one fit is unique or ``bootstrap_max_m`` is reached, then the last refusal stands."""
+    from .errors import AmbiguousAlignmentError
+    from .registration import bootstrap
+
+    settings = registration_settings(cfg)
+    refusal = None
+    for submap, near, n_boot, fruits_odom in bootstrap_submaps(seq, cfg, gate_only):
+        try:
+            found, info = bootstrap(submap, near, anchors, T_guess, settings, (0, n_boot - 1), str(seq.root),
+                                    fruits_odom, ref.fruits.centroids)
+        except AmbiguousAlignmentError as e:
+            log.info("%s; growing the bootstrap submap", e)
+            refusal = e
+            continue
+        if refusal is not None:
+            info["grown_after_ambiguity"] = True
+        return found, info
+    raise refusal
 
 
 def make_associator(cfg: Config, ref):
@@ -458,7 +489,7 @@ def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrit
     """``fruittrack associate``: a later session registered to the reference map (registration.py), with the
     reference's fruit ids (Sec. III-D to III-F)."""
     from .io import write_png
-    from .registration import AnchorMap, ReferenceTracker, bootstrap
+    from .registration import AnchorMap, ReferenceTracker
     from .visualize import View, render_association
 
     check_run_outputs(out, cfg, overwrite, ("the reference REF", ref_dir), ("the current session CUR", cur_dir))
@@ -470,9 +501,7 @@ def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrit
     settings = registration_settings(cfg)
     anchors = AnchorMap(anchors_world, anchor_voxel_sizes_m(cfg, gate_only), near_world)
     T_guess = ref.poses[0] if len(ref.poses) else np.eye(4)  # the paper's assumption: the same start
-    submap, near, n_boot, fruits_odom = bootstrap_submap(seq, cfg, gate_only)
-    found, boot_info = bootstrap(submap, near, anchors, T_guess, settings, (0, n_boot - 1), str(seq.root),
-                                 fruits_odom, ref.fruits.centroids)
+    found, boot_info = register_bootstrap(seq, cfg, gate_only, anchors, T_guess, ref)
     T_ref_from_cur = found.fit.T_target_from_source
     reference = ReferenceTracker(anchors, T_ref_from_cur, settings, found.fit.fitness, str(seq.root))
     align_info = {"method": found.method, "static_points": counts}

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .errors import AlignmentError
+from .errors import AlignmentError, AmbiguousAlignmentError
 from .geometry import pose_difference, transform
 
 log = logging.getLogger(__name__)
@@ -338,8 +338,11 @@ def search_alignment(source_points: np.ndarray, anchors: AnchorMap, T_guess: np.
         alts.append((round(fit_of[id(T)].fitness, 4), round(dt, 3), round(dr, 2), T))
     alts.sort(key=lambda a: -a[0])
     # The guess is the prior (the paper's same-start assumption, or the estimate along a session): among near-equal
-    # fits it decides, so only a solution away from it has to be unique to be trusted.
-    ambiguity = alts[0][0] / best.fitness if alts and best.fitness > 0 and method != "guess" else 0.0
+    # fits it decides, so only a solution away from it has to be unique to be trusted. A guess whose refinement
+    # left its own basin was no prior (the session started elsewhere): then the choice must be unique too.
+    moved_t, moved_r = pose_difference(T_guess, best.T_target_from_source)
+    prior_holds = method == "guess" and moved_t <= tol_t and moved_r <= tol_r
+    ambiguity = alts[0][0] / best.fitness if alts and best.fitness > 0 and not prior_holds else 0.0
     return SearchResult(best, method, float(ambiguity), n_hyp, [a[:3] for a in alts[:5]], [a[3] for a in alts])
 
 
@@ -471,11 +474,11 @@ def bootstrap(submap_odom: np.ndarray, near: np.ndarray | None, anchors: AnchorM
             f"of its static structure (need {100 * s.min_fitness:.0f}%); not the same row, or the scene changed "
             f"beyond recognition")
     if res.ambiguity >= s.max_ambiguity and not fruit_info.get("resolved"):
-        raise AlignmentError(
+        raise AmbiguousAlignmentError(
             f"{where}: frames {frames[0]}-{frames[1]} fit the reference in more than one place (an alternative "
             f"{res.alternatives[0][1]:.2f} m / {res.alternatives[0][2]:.1f} deg away fits "
-            f"{100 * res.ambiguity:.0f}% as well): a repetitive row; start the session nearer the reference's start "
-            f"or raise alignment.bootstrap_m")
+            f"{100 * res.ambiguity:.0f}% as well, and the fruits seen do not tell them apart): a repetitive row; "
+            f"start the session nearer the reference's start or raise alignment.bootstrap_max_m")
     return res, info
 
 
