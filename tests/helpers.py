@@ -7,7 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from fruittrack.geometry import invert
 from fruittrack.io import Sequence, read_label_png
+from fruittrack.outputs import read_map_output
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DATA = SHARED / "data"
@@ -60,3 +62,15 @@ def association_scores(ref_seq, ref_pred, cur_seq, cur_pred, min_frames: int = 1
     return {"both": len(both), "correct": correct, "recall": correct / max(len(both), 1),
             "precision": claimed_ok / max(len(claimed), 1), "new_gt": len(new_gt),
             "new_gt_given_new_ids": sum(cur_id[g] not in ref_pred_ids for g in new_gt)}
+
+
+def gt_T(seq_dir):
+    return np.loadtxt(seq_dir / "gt_T_scene_from_world.txt").reshape(4, 4)
+
+
+def ate_in_reference_frame(ref_dir, cur_dir, out) -> float:
+    """RMSE of the current trajectory against its ground truth mapped into the reference world frame."""
+    T = invert(gt_T(ref_dir)) @ gt_T(cur_dir)  # ref world <- cur world
+    gt = T @ Sequence(cur_dir).gt_poses
+    est = read_map_output(out).poses
+    return float(np.sqrt((np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1) ** 2).mean()))

@@ -209,22 +209,42 @@ def row_fitness(source_points: np.ndarray, near: np.ndarray | None, anchors: Anc
     return float(np.isfinite(d).mean())
 
 
-def register_submap(source_points: np.ndarray, anchors: AnchorMap, T_guess: np.ndarray, *,
-                    first_level: int = 0, iterations: int = 15, min_eigen_ratio: float = 1e-3,
-                    max_points: int = 3000) -> SubmapFit:
-    """Register ``source_points (N,3)`` (a submap, in its odometry frame) to ``anchors``, coarse to fine, from
-    ``T_guess`` (anchors' frame from source frame). Correspondences reach three voxels of each level and the robust
-    kernel's scale is one voxel; the fitness is measured at 1.5 finest voxels."""
-    src_all = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
+class SubmapSamples:
+    """A submap's points and their sample at each anchor level, drawn once: every hypothesis registers the same
+    points (seeded by the level, so a cached sample is the one a fresh draw would give)."""
+
+    def __init__(self, points: np.ndarray, voxel_sizes_m: tuple[float, ...], max_points: int = 3000):
+        self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        self.voxel_sizes_m = voxel_sizes_m
+        self.max_points = max_points
+        self._levels: dict = {}
+
+    def level(self, k: int) -> np.ndarray:
+        if k not in self._levels:
+            self._levels[k] = _sample(self.points, self.voxel_sizes_m[k], self.max_points, k)
+        return self._levels[k]
+
+
+def _samples(source, anchors: AnchorMap) -> SubmapSamples:
+    return source if isinstance(source, SubmapSamples) else SubmapSamples(source, anchors.voxel_sizes_m)
+
+
+def register_submap(source, anchors: AnchorMap, T_guess: np.ndarray, *, first_level: int = 0,
+                    iterations: int = 15, min_eigen_ratio: float = 1e-3) -> SubmapFit:
+    """Register ``source`` (a submap, ``points (N,3)`` in its odometry frame, or its :class:`SubmapSamples`) to
+    ``anchors``, coarse to fine, from ``T_guess`` (anchors' frame from source frame). Correspondences reach three
+    voxels of each level and the robust kernel's scale is one voxel; the fitness is measured at 1.5 finest
+    voxels."""
+    samples = _samples(source, anchors)
     T = np.asarray(T_guess, dtype=np.float64).copy()
     n_deg = 0
-    src = src_all
+    src = samples.points
     for level in range(first_level, len(anchors.levels)):
         v = anchors.voxel_sizes_m[level]
         tgt, tgt_n, tree = anchors.levels[level]
         if tree is None:
             break
-        src = _sample(src_all, v, max_points, level)
+        src = samples.level(level)
         T, n_deg = _icp_level(src, tgt, tgt_n, tree, T, 3.0 * v, v, iterations, min_eigen_ratio)
     tol = 1.5 * anchors.voxel_sizes_m[-1]
     fitness, rmse = fit_quality(src, anchors, T, tol)
@@ -249,9 +269,10 @@ class SearchResult:
     alternative_transforms: list = field(default_factory=list)  # their (4,4) transforms, same order
 
 
-def search_alignment(source_points: np.ndarray, anchors: AnchorMap, T_guess: np.ndarray, s: "Settings",
+def search_alignment(source, anchors: AnchorMap, T_guess: np.ndarray, s: "Settings",
                      guess_margin: float = 0.05, fruits_odom: np.ndarray | None = None,
-                     ref_fruits_world: np.ndarray | None = None, fruit_cap_m: float = 0.15) -> SearchResult:
+                     ref_fruits_world: np.ndarray | None = None, fruit_cap_m: float = 0.15,
+                     pivot_world: np.ndarray | None = None) -> SearchResult:
     """Hypotheses around ``T_guess`` (offsets on the ground plane within ``s.search_radius_m``, turns about the
     up axis within ``s.search_yaw_deg``), and FPFH global registration, each refined coarse to fine; the best
     fitness wins.
@@ -259,8 +280,13 @@ def search_alignment(source_points: np.ndarray, anchors: AnchorMap, T_guess: np.
     The guess itself (the paper's same-start assumption, or the current estimate along a session) keeps its place
     unless another hypothesis fits better by more than ``guess_margin`` (relative): a repetitive row offers
     near-equal alternatives, and the prior should decide among equals. ``ambiguity`` is the best fitness of a
-    hypothesis more than three finest voxels or 3 degrees away, over the chosen fitness."""
-    src_all = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
+    hypothesis more than three finest voxels or 3 degrees away, over the chosen fitness.
+
+    The turns are about ``pivot_world`` (where the robot stands under the guess: its offset is what the radius
+    bounds; a turn about the submap's centroid, a metre ahead, would move the robot by more than the radius); None:
+    the centroid."""
+    samples = _samples(source, anchors)
+    src_all = samples.points
     v0 = anchors.voxel_sizes_m[0]
     src0 = _sample(src_all, v0, 500, s.seed)
     tree0 = anchors.levels[0][2]
@@ -271,7 +297,7 @@ def search_alignment(source_points: np.ndarray, anchors: AnchorMap, T_guess: np.
     e1 = np.eye(3)[(s.up_axis + 1) % 3]
     e2 = np.cross(up, e1)
     P0 = transform(T_guess, src0)
-    c = P0.mean(axis=0)
+    c = P0.mean(axis=0) if pivot_world is None else np.asarray(pivot_world, dtype=np.float64).reshape(3)
     radius_m = s.search_radius_m
     steps = np.arange(-radius_m, radius_m + 1e-9, s.search_step_m) if s.search_step_m > 0 else np.zeros(1)
     ab = np.array([(x, y) for x in steps for y in steps if x * x + y * y <= radius_m * radius_m + 1e-9])
@@ -308,11 +334,11 @@ def search_alignment(source_points: np.ndarray, anchors: AnchorMap, T_guess: np.
                 by_fruit.append((float(med[k]), float(np.degrees(yaw)), hyp(int(k))))
     scored.sort(key=lambda x: -x[0])
     by_fruit.sort(key=lambda x: x[0])
-    fits: list[tuple[SubmapFit, str]] = [(register_submap(src_all, anchors, T_guess), "guess")]
+    fits: list[tuple[SubmapFit, str]] = [(register_submap(samples, anchors, T_guess), "guess")]
     sep = (2 * v0, 2 * s.search_yaw_step_deg)
     kept = _distinct([T for _, _, T in scored], [], 10, *sep)
     kept_f = _distinct([T for _, _, T in by_fruit], kept, 6, *sep)
-    fits += [(register_submap(src_all, anchors, T), "search") for T in kept + kept_f]
+    fits += [(register_submap(samples, anchors, T), "search") for T in kept + kept_f]
     n_hyp = len(shifts) * len(yaws)
     if s.global_registration and max(f.fitness for f, _ in fits) < s.min_fitness:
         from .alignment import global_register
@@ -322,7 +348,7 @@ def search_alignment(source_points: np.ndarray, anchors: AnchorMap, T_guess: np.
             g = global_register(src_all, anchors.points, voxel_size_m=voxel, max_iterations=s.ransac_max_iterations,
                                 confidence=s.ransac_confidence, seed=s.seed, min_fitness=0.0, max_rmse_m=1.0,
                                 max_ambiguity=2.0, min_support=3)
-            fits.append((register_submap(src_all, anchors, g.T_target_from_source, first_level=1), "global"))
+            fits.append((register_submap(samples, anchors, g.T_target_from_source, first_level=1), "global"))
         except AlignmentError as e:
             log.debug("global registration gave no hypothesis: %s", e)
     guess_fit = fits[0][0]
@@ -398,7 +424,7 @@ class Settings:
     seed: int
 
 
-def fruit_evidence(res: SearchResult, submap_odom: np.ndarray, anchors: AnchorMap, fruits_odom: np.ndarray | None,
+def fruit_evidence(res: SearchResult, submap_odom, anchors: AnchorMap, fruits_odom: np.ndarray | None,
                    ref_fruits_world: np.ndarray | None, fitness_share: float = 0.75, gate_m: float = 0.1,
                    min_fruits: int = 5) -> tuple[SearchResult, dict]:
     """Among the fits within ``fitness_share`` of the chosen one's geometric fitness (it and every distinct
@@ -449,9 +475,10 @@ def bootstrap(submap_odom: np.ndarray, near: np.ndarray | None, anchors: AnchorM
     Fruits: where the static structure repeats (pots and stems every plant spacing, leaves redrawn) several fits are
     nearly as good, a plant spacing apart. The fruits seen in the bootstrap frames (``fruits_odom (K,3)``, every
     observation) against the reference's (``ref_fruits_world (M,3)``) decide among them (:func:`fruit_evidence`)."""
-    res = search_alignment(submap_odom, anchors, T_guess, s, fruits_odom=fruits_odom,
-                           ref_fruits_world=ref_fruits_world)
-    res, fruit_info = fruit_evidence(res, submap_odom, anchors, fruits_odom, ref_fruits_world)
+    samples = SubmapSamples(submap_odom, anchors.voxel_sizes_m)
+    res = search_alignment(samples, anchors, T_guess, s, fruits_odom=fruits_odom, ref_fruits_world=ref_fruits_world,
+                           pivot_world=T_guess[:3, 3])  # the odometry frame's origin: the robot at frame 0
+    res, fruit_info = fruit_evidence(res, samples, anchors, fruits_odom, ref_fruits_world)
     f = res.fit
     dt, dr = pose_difference(T_guess, f.T_target_from_source)
     info = {"frames": [frames[0], frames[1]], "points": f.n_source, "method": res.method,
@@ -555,7 +582,8 @@ class ReferenceTracker:
     def _relocalise(self, i: int, src: np.ndarray, entry: dict) -> None:
         s = self.s
         try:
-            res = search_alignment(src, self.anchors, self.T_ref_from_odom, s)
+            here = self.T_ref_from_odom @ self._frames[-1][1] if self._frames else self.T_ref_from_odom
+            res = search_alignment(src, self.anchors, self.T_ref_from_odom, s, pivot_world=here[:3, 3])
         except AlignmentError:
             res = None
         need = max(s.min_fitness, s.min_relative_fitness * self.baseline_fitness)

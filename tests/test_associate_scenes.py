@@ -1,0 +1,95 @@
+"""End-to-end ``fruittrack associate`` on scenes of their own (issue 11): a large start offset, a chain of three
+sessions, redrawn leaves with the next row out of range, another aisle. Apart from test_associate.py so that the
+two halves run in parallel (``pytest -n``)."""
+
+from __future__ import annotations
+
+import json
+
+from fruittrack.cli import main
+from fruittrack.config import load_config
+from fruittrack.io import Sequence
+from fruittrack.pipeline import run_associate, run_map
+
+from helpers import ate_in_reference_frame, association_scores, id_votes, majority
+
+
+def test_bootstrap_search_recovers_large_start_offset(tmp_path):
+    """A later session that starts half a metre and 10 degrees away: the bootstrap's search finds it, and the
+    health record says how (issue 11)."""
+    from fruittrack.simulation import simulate
+
+    sessions = simulate(tmp_path / "far", load_config(None, ["simulation.start_offset_m=0.5",
+                                                             "simulation.start_offset_deg=10"]),
+                        sessions=2, seed=3, frames=80, regime="easy", contact_sheet=False, overwrite=False,
+                        progress=None)
+    ref = tmp_path / "ref"
+    run_map(sessions[0], ref, load_config())
+    out = tmp_path / "cur"
+    res = run_associate(ref, sessions[1], out, load_config())
+    boot = res.extra["registration"]["bootstrap"]
+    assert res.extra["alignment"]["method"] in ("search", "global")
+    assert boot["offset_from_guess_m"] > 0.3
+    assert ate_in_reference_frame(sessions[0], sessions[1], out) < 0.03
+    assert boot["fitness"] >= load_config().alignment.min_submap_fitness
+
+
+def test_three_sessions_chain(tmp_path):
+    from fruittrack.simulation import simulate
+
+    sessions = simulate(tmp_path / "chain", load_config(), sessions=3, seed=5, frames=70, regime="easy",
+                        contact_sheet=False, overwrite=False, progress=None)
+    m0, a1, a2 = tmp_path / "m0", tmp_path / "a1", tmp_path / "a2"
+    run_map(sessions[0], m0, load_config())
+    run_associate(m0, sessions[1], a1, load_config())
+    run_associate(a1, sessions[2], a2, load_config())
+    ids = [majority(id_votes(s, o)[0]) for s, o in zip(sessions, (m0, a1, a2))]
+    in_all = set(ids[0]) & set(ids[1]) & set(ids[2])
+    assert len(in_all) >= 5
+    kept = [g for g in in_all if ids[0][g] == ids[1][g] == ids[2][g]]
+    assert len(kept) / len(in_all) >= 0.95, (len(kept), len(in_all))
+
+
+@pytest.mark.slow
+def test_redrawn_leaves_and_far_next_row_keep_the_ids(tmp_path):
+    """The case a user measured on an independent generator (issue 11): every leaf drawn anew between sessions,
+    the next row beyond the ICP's range. Registering every frame to the reference's static points lost the
+    session there; the submap registration keeps the ids and records its health."""
+    from fruittrack.simulation import simulate
+
+    cfg = load_config(None, ["simulation.row_length_m=2.5"])
+    sessions = simulate(tmp_path / "sim", cfg, sessions=2, seed=1, frames=None, regime="easy", contact_sheet=False,
+                        overwrite=False, progress=None, scene="independent")
+    run_map(sessions[0], tmp_path / "ref", load_config())
+    res = run_associate(tmp_path / "ref", sessions[1], tmp_path / "cur", load_config())
+    s = association_scores(sessions[0], tmp_path / "ref", sessions[1], tmp_path / "cur")
+    assert s["recall"] >= 0.95 and s["precision"] >= 0.95, s
+    assert ate_in_reference_frame(sessions[0], sessions[1], tmp_path / "cur") < 0.02
+    health = json.loads((tmp_path / "cur" / "summary.json").read_text())["registration"]
+    assert health["checks"] >= 3 and health["ok"] == health["checks"]
+    assert len(health["odometry"]["fitness"]) == len(Sequence(sessions[1]))
+    assert health["bootstrap"]["frames"][0] == 0 and health["bootstrap"]["fitness"] > 0.15
+
+
+@pytest.mark.slow
+def test_session_of_another_aisle_is_refused(tmp_path, capsys):
+    """A later session whose static structure differs from the reference (another aisle: the row at another
+    distance, no pipes, no next row) is refused with one line naming the frames, and nothing is written
+    (issue 11)."""
+    from fruittrack.simulation import simulate
+
+    ref_sim = simulate(tmp_path / "a", load_config(None, ["simulation.row_length_m=1.5"]), sessions=1, seed=2,
+                       frames=None, regime="easy", contact_sheet=False, overwrite=False, progress=None)
+    other = simulate(tmp_path / "b", load_config(None, ["simulation.row_length_m=1.5", "simulation.pipes=false",
+                                                        "simulation.second_row=false",
+                                                        "simulation.camera_distance_m=0.75"]),
+                     sessions=1, seed=7, frames=None, regime="easy", contact_sheet=False, overwrite=False,
+                     progress=None)
+    run_map(ref_sim[0], tmp_path / "ref", load_config())
+    out = tmp_path / "cur"
+    code = main(["-q", "associate", str(tmp_path / "ref"), str(other[0]), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and err.count("\n") == 0 and "Traceback" not in err, err
+    assert "frames 0-" in err and ("cannot be registered" in err or "more than one place" in err
+                                   or "found a reference fruit" in err), err
+    assert not out.exists()
