@@ -158,3 +158,71 @@ def test_tracker_removes_drift_and_refuses_a_lost_session(scene):
     with pytest.raises(AlignmentError, match=r"CUR: lost the reference from frame \d+ to frame \d+"):
         for i, T, p in frames(150, 0.01):  # 1 cm per frame: far beyond what a check may correct
             tr.pose(i, T, p)
+
+
+def test_search_turns_about_the_robot_not_the_submap(scene):
+    """A robot parked 0.47 m off and turned 20 deg: about its own position that is a 0.47 m offset, inside the
+    search radius; about the submap's centroid a metre ahead it would need a shift beyond the radius."""
+    static, ref_leaves, cur_leaves = scene
+    anchors = AnchorMap(np.concatenate([static, ref_leaves]), VOXELS)
+    T_true = make_T(_rz(20.0), [-0.4, 0.25, 0.0])
+    src = _current_submap(static, cur_leaves, T_true, 0.0, 2.0)
+    c = src.mean(axis=0)
+    shift_about_centroid = T_true[:3, 3] + T_true[:3, :3] @ c - c
+    assert np.linalg.norm(shift_about_centroid[:2]) > _settings().search_radius_m  # the case that failed before
+    res, info = bootstrap(src, None, anchors, np.eye(4), _settings(), (0, 10), "CUR")
+    dt, dr = _pose_error(res.fit.T_target_from_source, T_true)
+    assert dt < 0.01 and dr < 0.4, (dt, dr, info)
+
+
+def _periodic_row(rng, stand: bool) -> np.ndarray:
+    """Identical pots and straight stems every 0.4 m (a row that repeats exactly) and, optionally, one stand at
+    x = 2.0-2.3 m that does not repeat."""
+    parts = []
+    for x in np.arange(0.0, 3.01, 0.4):
+        a = rng.uniform(0, 2 * np.pi, 800)
+        parts.append(np.column_stack([x + 0.09 * np.cos(a), 0.7 + 0.09 * np.sin(a), rng.uniform(0, 0.3, 800)]))
+        parts.append(np.column_stack([np.full(300, x), np.full(300, 0.7), rng.uniform(0.3, 1.5, 300)]))
+    if stand:
+        p = rng.uniform([2.0, 0.55, 0.3], [2.3, 0.75, 0.6], (4000, 3))
+        k = rng.integers(0, 3, len(p))  # onto the faces of the box
+        lo, hi = np.array([2.0, 0.55, 0.3]), np.array([2.3, 0.75, 0.6])
+        p[np.arange(len(p)), k] = np.where(rng.random(len(p)) < 0.5, lo[k], hi[k])
+        parts.append(p)
+    return np.concatenate(parts)
+
+
+def test_ambiguous_bootstrap_grows_until_unique(monkeypatch):
+    """Half a spacing off on a row that repeats exactly: the first metre fits two places equally, so the
+    bootstrap grows; the longer submap reaches the stand that does not repeat and is registered (issue 11). When
+    every submap stays ambiguous, the session is refused with one line."""
+    from types import SimpleNamespace
+
+    from fruittrack import pipeline
+    from fruittrack.config import Config
+    from fruittrack.errors import AmbiguousAlignmentError
+
+    world = _periodic_row(np.random.default_rng(0), stand=True)
+    anchors = AnchorMap(world, VOXELS)
+    T_true = make_T(None, [0.2, 0.0, 0.0])
+    cur = transform(invert(T_true), world + np.random.default_rng(1).normal(0, 0.002, world.shape))
+    short = cur[(cur[:, 0] > 0.3) & (cur[:, 0] < 1.3)]
+    long_ = cur[(cur[:, 0] > 0.3) & (cur[:, 0] < 2.5)]
+    cfg = Config()
+    cfg.alignment.global_registration = False
+    seq = SimpleNamespace(root="CUR")
+    ref = SimpleNamespace(fruits=SimpleNamespace(centroids=np.zeros((0, 3))))
+
+    def submaps(*subs):
+        def gen(seq, cfg, gate_only):
+            for k, s in enumerate(subs):
+                yield s, None, 10 * (k + 1), np.zeros((0, 3))
+        return gen
+
+    monkeypatch.setattr(pipeline, "bootstrap_submaps", submaps(short, long_))
+    found, info = pipeline.register_bootstrap(seq, cfg, False, anchors, np.eye(4), ref)
+    dt, _ = _pose_error(found.fit.T_target_from_source, T_true)
+    assert dt < 0.01 and info["grown_after_ambiguity"] and info["frames"] == [0, 19], (dt, info)
+    monkeypatch.setattr(pipeline, "bootstrap_submaps", submaps(short, short))
+    with pytest.raises(AmbiguousAlignmentError, match=r"CUR: frames 0-19 fit the reference in more than one place"):
+        pipeline.register_bootstrap(seq, cfg, False, anchors, np.eye(4), ref)

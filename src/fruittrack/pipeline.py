@@ -412,9 +412,11 @@ def bootstrap_submaps(seq: Sequence, cfg: Config, gate_only: bool):
     features = make_feature_motion(cfg, seq.camera)
     clouds, near, fruit_obs, travel, last = [], [], [], 0.0, None
     n = min(len(seq), max(1, a.bootstrap_max_frames))
-    next_m = a.bootstrap_m
+    next_m, yielded = a.bootstrap_m, 0
 
     def submap(used: int):
+        nonlocal yielded
+        yielded = used
         fruits = np.concatenate(fruit_obs) if fruit_obs else np.zeros((0, 3))
         return np.concatenate(clouds), np.concatenate(near), used, fruits
 
@@ -440,10 +442,10 @@ def bootstrap_submaps(seq: Sequence, cfg: Config, gate_only: bool):
             if next_m + 1e-9 >= a.bootstrap_max_m:
                 return
             next_m = min(next_m + a.bootstrap_m, a.bootstrap_max_m)
-    if clouds:
-        yield submap(n)
-    else:
+    if not clouds:
         yield np.zeros((0, 3)), np.zeros(0, bool), n, np.zeros((0, 3))
+    elif yielded < n:  # the session (or bootstrap_max_frames) ended first
+        yield submap(n)
 
 
 def register_bootstrap(seq: Sequence, cfg: Config, gate_only: bool, anchors, T_guess: np.ndarray, ref):

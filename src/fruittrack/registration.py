@@ -12,8 +12,10 @@ from *submaps*, never from a single frame:
    constrain all six degrees of freedom), then that submap is registered to the reference's static anchors, coarse
    to fine with a robust kernel (:func:`register_submap`). The paper's same-start guess is refined first; a search
    over start offsets (:func:`search_alignment`) and, where it helps, FPFH global registration give competing
-   hypotheses. The best fit wins; an alternative almost as good but elsewhere (a plant spacing along the row) makes
-   the bootstrap *ambiguous* and the session is refused.
+   hypotheses, and the fruits seen decide among near-equal fits (:func:`fruit_evidence`). The best fit wins; an
+   alternative almost as good but elsewhere (a plant spacing along the row) makes the bootstrap *ambiguous*
+   (:class:`AmbiguousAlignmentError`): ``pipeline.register_bootstrap`` then grows the submap (up to
+   ``alignment.bootstrap_max_m``) and refuses the session only when it stays ambiguous.
 2. **Checks along the session.** Every ``check_interval_m`` the last ``submap_length_m`` of the session is
    registered again from the current estimate. A good fit updates ``T_ref_from_odom`` (removing the odometry's
    drift); a poor one is recorded and skipped. After ``max_unregistered_m`` without a good fit the session is
