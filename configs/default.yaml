@@ -151,6 +151,7 @@ simulation:
   jitter_lateral_m: 0.005
   jitter_heading_deg: 0.5
   noise: true
+  mot_files: true
   depth_noise_base_m: 0.001
   depth_noise_quadratic_per_m: 0.0025
   depth_hole_fraction: 0.015

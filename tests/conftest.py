@@ -18,6 +18,7 @@ def small_sim_config(noise: bool = True):
     cfg = Config()
     cfg.simulation.row_length_m = SIM_ROW_LENGTH_M
     cfg.simulation.noise = noise
+    cfg.simulation.mot_files = False  # only the track-video tests read them; they simulate their own
     return cfg
 
 

@@ -13,6 +13,7 @@ from fruittrack.outputs import read_map_output
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DATA = SHARED / "data"
+NO_MOT = "simulation.mot_files=false"  # simulated rows for tests that do not read the MOTChallenge files
 
 
 def id_votes(seq_dir: Path, pred_dir: Path, depth_min_m: float = 0.4, depth_max_m: float = 1.0):

@@ -14,7 +14,7 @@ from fruittrack.config import load_config
 from fruittrack.outputs import read_map_output
 from fruittrack.pipeline import run_associate, run_map
 
-from helpers import DATA, ate_in_reference_frame, association_scores, id_votes, majority
+from helpers import DATA, NO_MOT, ate_in_reference_frame, association_scores, id_votes, majority
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def easy_pair(tmp_path_factory):
     from fruittrack.simulation import simulate
 
     root = tmp_path_factory.mktemp("easy")
-    sessions = simulate(root / "sim", load_config(None, ["simulation.row_length_m=4.0"]), sessions=2, seed=0,
+    sessions = simulate(root / "sim", load_config(None, ["simulation.row_length_m=4.0", NO_MOT]), sessions=2, seed=0,
                         frames=None, regime="easy", contact_sheet=False, overwrite=False, progress=None)
     run_map(sessions[0], root / "ref", load_config())
     run_associate(root / "ref", sessions[1], root / "cur", load_config())

@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from fruittrack.cli import main
 from fruittrack.config import load_config
 from fruittrack.io import Sequence
 from fruittrack.pipeline import run_associate, run_map
 
-from helpers import ate_in_reference_frame, association_scores, id_votes, majority
+from helpers import NO_MOT, ate_in_reference_frame, association_scores, id_votes, majority
 
 
 def test_bootstrap_search_recovers_large_start_offset(tmp_path):
@@ -19,7 +21,7 @@ def test_bootstrap_search_recovers_large_start_offset(tmp_path):
     health record says how (issue 11)."""
     from fruittrack.simulation import simulate
 
-    sessions = simulate(tmp_path / "far", load_config(None, ["simulation.start_offset_m=0.5",
+    sessions = simulate(tmp_path / "far", load_config(None, [NO_MOT, "simulation.start_offset_m=0.5",
                                                              "simulation.start_offset_deg=10"]),
                         sessions=2, seed=3, frames=80, regime="easy", contact_sheet=False, overwrite=False,
                         progress=None)
@@ -37,7 +39,7 @@ def test_bootstrap_search_recovers_large_start_offset(tmp_path):
 def test_three_sessions_chain(tmp_path):
     from fruittrack.simulation import simulate
 
-    sessions = simulate(tmp_path / "chain", load_config(), sessions=3, seed=5, frames=70, regime="easy",
+    sessions = simulate(tmp_path / "chain", load_config(None, [NO_MOT]), sessions=3, seed=5, frames=70, regime="easy",
                         contact_sheet=False, overwrite=False, progress=None)
     m0, a1, a2 = tmp_path / "m0", tmp_path / "a1", tmp_path / "a2"
     run_map(sessions[0], m0, load_config())
@@ -57,7 +59,7 @@ def test_redrawn_leaves_and_far_next_row_keep_the_ids(tmp_path):
     session there; the submap registration keeps the ids and records its health."""
     from fruittrack.simulation import simulate
 
-    cfg = load_config(None, ["simulation.row_length_m=2.5"])
+    cfg = load_config(None, ["simulation.row_length_m=2.5", NO_MOT])
     sessions = simulate(tmp_path / "sim", cfg, sessions=2, seed=1, frames=None, regime="easy", contact_sheet=False,
                         overwrite=False, progress=None, scene="independent")
     run_map(sessions[0], tmp_path / "ref", load_config())
@@ -78,9 +80,9 @@ def test_session_of_another_aisle_is_refused(tmp_path, capsys):
     (issue 11)."""
     from fruittrack.simulation import simulate
 
-    ref_sim = simulate(tmp_path / "a", load_config(None, ["simulation.row_length_m=1.5"]), sessions=1, seed=2,
+    ref_sim = simulate(tmp_path / "a", load_config(None, ["simulation.row_length_m=1.5", NO_MOT]), sessions=1, seed=2,
                        frames=None, regime="easy", contact_sheet=False, overwrite=False, progress=None)
-    other = simulate(tmp_path / "b", load_config(None, ["simulation.row_length_m=1.5", "simulation.pipes=false",
+    other = simulate(tmp_path / "b", load_config(None, ["simulation.row_length_m=1.5", NO_MOT, "simulation.pipes=false",
                                                         "simulation.second_row=false",
                                                         "simulation.camera_distance_m=0.75"]),
                      sessions=1, seed=7, frames=None, regime="easy", contact_sheet=False, overwrite=False,

@@ -392,6 +392,9 @@ class SimulationConfig:
     jitter_heading_deg: NonNeg = 0.5
     # --- sensor noise (off: exact depth, no holes, no colour noise)
     noise: bool = True
+    # MOTChallenge gt/gt.txt and det/det.txt per session (for track-video and its eval): the masks and colour are
+    # read back and the detector emulator runs per frame, about half the rendering's time again.
+    mot_files: bool = True
     # Depth sigma = depth_noise_base_m + depth_noise_quadratic_per_m * z^2 (z = depth in metres).
     depth_noise_base_m: NonNeg = 0.001
     depth_noise_quadratic_per_m: NonNeg = 0.0025

@@ -244,7 +244,10 @@ def _simulate_into(stage: Path, cfg, sessions: int, seed: int, n_frames: int, co
             writer.abort()
             raise
         writer.finish(poses_scene, state, prev_state, harvested, k)
-        from .mot_gt import write_mot_files; write_mot_files(folder, cfg)  # MOTChallenge gt/det (track-video)
+        if sim.mot_files:
+            from .mot_gt import write_mot_files
+
+            write_mot_files(folder, cfg)  # MOTChallenge gt/det (track-video)
         sheets.append(writer.samples)
     return sheets
 
