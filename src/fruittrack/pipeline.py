@@ -540,8 +540,11 @@ def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrit
 
 
 def _check_matched_share(res, n_ref: int, n_cur: int, cfg: Config, where: Path, boot_end: int) -> None:
-    """Refuse a session whose fruits hardly meet the reference's (``association.min_matched_fraction``)."""
+    """Refuse a session whose fruits hardly meet the reference's (``association.min_matched_fraction``). Only for
+    the 3D rule: the paper's 2D baselines match few fruits by design (Table IV), whatever the registration."""
     a = cfg.association
+    if cfg.tracking.method != "centers3d":
+        return
     n = min(n_ref, n_cur)
     matched = sum(1 for s in res.status.values() if s == "matched")
     if n >= a.min_fruits_to_judge and matched < a.min_matched_fraction * n:
