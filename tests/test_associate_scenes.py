@@ -85,11 +85,11 @@ def test_session_of_another_aisle_is_refused(tmp_path, capsys):
     other = simulate(tmp_path / "b", load_config(None, ["simulation.row_length_m=1.5", NO_MOT, "simulation.pipes=false",
                                                         "simulation.second_row=false",
                                                         "simulation.camera_distance_m=0.75"]),
-                     sessions=1, seed=7, frames=None, regime="easy", contact_sheet=False, overwrite=False,
+                     sessions=2, seed=7, frames=None, regime="easy", contact_sheet=False, overwrite=False,
                      progress=None)
     run_map(ref_sim[0], tmp_path / "ref", load_config())
     out = tmp_path / "cur"
-    code = main(["-q", "associate", str(tmp_path / "ref"), str(other[0]), "--out", str(out)])
+    code = main(["-q", "associate", str(tmp_path / "ref"), str(other[1]), "--out", str(out)])
     err = capsys.readouterr().err.strip()
     assert code == 1 and err.count("\n") == 0 and "Traceback" not in err, err
     assert "frames 0-" in err and ("cannot be registered" in err or "more than one place" in err
