@@ -460,7 +460,11 @@ def fruit_evidence(res: SearchResult, submap_odom, anchors: AnchorMap, fruits_od
         dt, dr = pose_difference(chosen.T_target_from_source, cands[k].T_target_from_source)
         log.info("fruit evidence moved the bootstrap registration by %.3f m / %.2f deg (median fruit distance "
                  "%.3f m instead of %.3f m)", dt, dr, scores[k], scores[0])
-        return SearchResult(cands[k], "fruits", res.ambiguity, res.n_hypotheses, res.alternatives,
+        # away from the geometric choice (perhaps the prior) the new one must be unique like any other: its
+        # ambiguity is the best other fit over its own, unless the fruits single it out ("resolved")
+        others_fit = max(f.fitness for j, f in enumerate(cands) if j != k)
+        ambiguity = max(res.ambiguity, others_fit / cands[k].fitness if cands[k].fitness > 0 else float("inf"))
+        return SearchResult(cands[k], "fruits", ambiguity, res.n_hypotheses, res.alternatives,
                             res.alternative_transforms), info
     info["decided"] = False
     return res, info
