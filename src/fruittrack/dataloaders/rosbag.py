@@ -302,23 +302,26 @@ class BagSequence:
         for t, cs in images.items():
             kind = self._image_kind(cs)
             (colour if kind == "colour" else depth if kind == "depth" else []).append((t, cs[0].msgtype))
+        topics = self._topic_list(by_topic)
         if rgb_topic is None:
-            if not colour:
-                raise InputError(self.root, "no colour image topic (sensor_msgs/Image rgb8/bgr8/mono8 or "
-                                            f"CompressedImage); topics: {self._topic_list(by_topic)}")
-            rgb_topic = min(colour, key=lambda x: _rank_colour(*x))[0]
-            if len(colour) > 1:
-                log.info("colour topic %s (also: %s; choose with --rgb-topic)", rgb_topic,
-                         ", ".join(t for t, _ in colour if t != rgb_topic))
+            rgb_topic = self._choose(colour, _rank_colour, "colour", "--rgb-topic",
+                                     "no colour image topic (sensor_msgs/Image rgb8/bgr8/mono8 or "
+                                     f"CompressedImage); topics: {topics}")
         if depth_topic is None:
-            if not depth:
-                raise InputError(self.root, "no depth image topic (sensor_msgs/Image 16UC1 or 32FC1, or compressedDepth);"
-                                            f" topics: {self._topic_list(by_topic)}; name it with --depth-topic")
-            depth_topic = min(depth, key=lambda x: _rank_depth(*x))[0]
-            if len(depth) > 1:
-                log.info("depth topic %s (also: %s; choose with --depth-topic)", depth_topic,
-                         ", ".join(t for t, _ in depth if t != depth_topic))
+            depth_topic = self._choose(depth, _rank_depth, "depth", "--depth-topic",
+                                       "no depth image topic (sensor_msgs/Image 16UC1 or 32FC1, or compressedDepth);"
+                                       f" topics: {topics}; name it with --depth-topic")
         return rgb_topic, depth_topic
+
+    def _choose(self, candidates: list, rank, what: str, flag: str, missing: str) -> str:
+        """The best-ranked of ``candidates`` ((topic, msgtype) pairs); the others are logged."""
+        if not candidates:
+            raise InputError(self.root, missing)
+        topic = min(candidates, key=lambda x: rank(*x))[0]
+        if len(candidates) > 1:
+            log.info("%s topic %s (also: %s; choose with %s)", what, topic,
+                     ", ".join(t for t, _ in candidates if t != topic), flag)
+        return topic
 
     def _image_kind(self, conns) -> str | None:
         """colour / depth from the first message's encoding (CompressedImage: its format)."""
