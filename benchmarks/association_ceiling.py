@@ -17,7 +17,7 @@ cues a perfect sensor would give:
 * ``+colour``: ripeness itself is one-way (also while the fruit is still green, which its hue cannot show), and two
   coloured fruits (ripeness > 0.5) of different final colours are not one fruit;
 * ``ratio r``: a pair is kept only when its distance is below ``r`` times the next candidate's, for either
-  member (Lowe's ratio test: abstain when two fruits are about as close).
+  member (``association.max_distance_ratio``: abstain when two fruits are about as close).
 
 ``recall = correct pairs / fruits in both sessions``, ``precision = correct / pairs``; per regime and rule the
 mean and the worst scene. A rule whose worst scene misses the acceptance figures of ``bench_scenes.py`` here,
@@ -41,7 +41,8 @@ from common import RESULTS, ROOT, machine  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "src"))
 
-RULES = ("positions", "ripening", "adaptive", "adaptive+ripening", "adaptive+ripening+size",
+RULES = ("positions", "ripening", "adaptive", "adaptive+ripening", "adaptive+ripening, ratio 0.7",
+         "adaptive+ripening, ratio 0.5", "adaptive+ripening+size",
          "adaptive+ripening+size+colour", "adaptive+ripening+size+colour, ratio 0.7",
          "adaptive+ripening+size+colour, ratio 0.5")
 
@@ -62,7 +63,7 @@ def fruit_pairs(seed: int, regime: str, row_length_m: float):
 def score(rule: str, ref: list, cur: list, noise_m: float, rng: np.random.Generator) -> tuple[float, float]:
     from scipy.spatial.distance import cdist
 
-    from fruittrack.association import adaptive_gate, hungarian_gated
+    from fruittrack.association import adaptive_gate, distinct_pairs, hungarian_gated
     from fruittrack.config import Config
     from fruittrack.tracking import ripeness_hue_deg
 
@@ -89,13 +90,7 @@ def score(rule: str, ref: list, cur: list, noise_m: float, rng: np.random.Genera
                              floor=floor)
         pairs = hungarian_gated(cost, gate)
     if "ratio" in rule:
-        ratio = float(rule.rsplit(" ", 1)[1])
-        kept = []
-        for r, c in pairs:
-            others = np.concatenate([np.delete(cost[r], c), np.delete(cost[:, c], r)])
-            if cost[r, c] < ratio * (others.min() if len(others) else np.inf):
-                kept.append((r, c))
-        pairs = kept
+        pairs = distinct_pairs(cost, pairs, float(rule.rsplit(" ", 1)[1]))
     both = len({f.id for f in ref} & {f.id for f in cur})
     correct = sum(cur[r].id == ref[c].id for r, c in pairs)
     return correct / max(both, 1), (correct / len(pairs) if pairs else 1.0)

@@ -28,12 +28,12 @@ def _drift(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
     return dist, float(np.linalg.norm(G[-1, :3, 3] - E[-1, :3, 3]))
 
 
-def run(frames, gt, cfg, repeat: int, workers: int) -> dict:
+def run(frames, gt, cfg, repeat: int, workers: int, camera=None) -> dict:
     from fruittrack.odometry import make_odometry
 
     best = None
     for _ in range(repeat):
-        odo = make_odometry(cfg)
+        odo = make_odometry(cfg, camera=camera)
         odo.workers = workers
         wall, cpu, est = [], [], []
         for pts in frames:
@@ -93,7 +93,7 @@ def main() -> None:
                "points_per_frame": round(float(np.mean([len(f) for f in frames])), 1),
                "icp_source_points_per_frame": round(float(np.mean(src)), 1),
                "depth_to_points_ms": round(points_ms, 3), "workers": args.workers,
-               **run(frames, seq.gt_poses, cfg, args.repeat, args.workers)}
+               **run(frames, seq.gt_poses, cfg, args.repeat, args.workers, cam)}
         rows.append(row)
         print(f"stride {stride} {residual:14s}: {row['points_per_frame']:7.0f} pts -> "
               f"{row['icp_source_points_per_frame']:5.0f}"

@@ -62,6 +62,7 @@ odometry:
   depth_noise_base_m: 0.001
   depth_noise_quadratic_per_m: 0.0015
   min_eigen_ratio: 0.002
+  seen_points_only: true
 tracking:
   method: centers3d
   gate_m: 0.0707
@@ -100,10 +101,11 @@ alignment:
 association:
   ref_gate_m: 0.2345
   final_assignment: hungarian
-  adaptive_gate: false
+  adaptive_gate: true
   adaptive_min_pairs: 10
   ripening_order: true
   max_hue_regress_deg: 30.0
+  max_distance_ratio: 1.0
   min_matched_fraction: 0.2
   min_fruits_to_judge: 10
 evaluation:

@@ -3,16 +3,18 @@ slambook sequences (skipped when /work/shared/data is absent)."""
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import NO_MOT
 
 from fruittrack.config import Config
-from fruittrack.geometry import depth_to_points, invert, make_T, stride_offset
-from fruittrack.odometry import (FeatureMotion, Odometry, VoxelStore, icp_depth_range_m, make_feature_motion,
-                                 make_odometry, rotation_angle, voxel_downsample_indices)
+from fruittrack.geometry import depth_to_points, in_view, invert, make_T, stride_offset, transform
+from fruittrack.odometry import (FeatureMotion, Odometry, OdometryView, VoxelStore, icp_depth_range_m,
+                                 make_feature_motion, make_odometry, rotation_angle, voxel_downsample_indices)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 TUM = DATA / "tum_fr1_xyz"
@@ -254,6 +256,69 @@ def test_registration_is_deterministic(synthetic_frames):
     a = [r.T_world_from_base for r in _run(Odometry(), frames[:30])]
     b = [r.T_world_from_base for r in _run(Odometry(), frames[:30])]
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_in_view_keeps_the_image_and_the_depth_range():
+    T_world_from_cam = make_T(None, [1.0, 0.0, 0.0])
+    pts_cam = np.array([[0.0, 0.0, 0.5],  # optical axis
+                        [0.52, 0.0, 1.0],  # u = 320 + 615 * 0.52 = 639.8: last column
+                        [0.53, 0.0, 1.0],  # u = 645.9: right of the image
+                        [0.0, -0.40, 1.0],  # v = -6: above it
+                        [0.0, 0.0, 0.3],  # nearer than the range
+                        [0.0, 0.0, 2.5],  # beyond it
+                        [0.0, 0.0, -1.0]])  # behind the camera
+    keep = in_view(pts_cam + [1.0, 0.0, 0.0], T_world_from_cam, K, 640, 480, 0.4, 2.0)
+    assert keep.tolist() == [True, True, False, False, False, False, False]
+
+
+def test_only_points_the_previous_frame_saw_are_registered(synthetic_frames):
+    """At 5.3 cm per frame (0.32 m/s at 6 frames/s) part of each frame is ground the previous frame did not have in
+    view: exactly those points leave the ICP; everything is still integrated; with a static map (a reference that
+    covers that ground) or without a camera model all are registered."""
+    gt, frames = synthetic_frames
+    view = OdometryView(K, 640, 480, T_BASE_FROM_CAM, 0.4, 1.0)
+    odo = Odometry(view=view)
+    fast = frames[::4]
+    results = [odo.register_frame(f) for f in fast]
+    assert all(r.ok for r in results)
+    for k in range(1, len(fast)):
+        r = results[k]
+        src = fast[k][r.source_idx]
+        expect = in_view(src @ r.T_guess[:3, :3].T + r.T_guess[:3, 3], odo.poses[k - 1] @ T_BASE_FROM_CAM, K, 640,
+                         480, 0.4, 1.0)
+        assert r.n_registered == int(expect.sum()) < r.n_points
+        prev_cam = odo.poses[k - 1] @ T_BASE_FROM_CAM
+        new = ~in_view(transform(r.T_world_from_base, fast[k]), prev_cam, K, 640, 480, 0.4, 1.0)
+        new_in = ~in_view(transform(r.T_world_from_base, fast[k][r.accepted_idx]), prev_cam, K, 640, 480, 0.4, 1.0)
+        assert new_in.sum() >= 0.5 * new.sum()  # new ground is integrated (one point per half-voxel cell)
+    assert np.mean([r.n_registered / r.n_points for r in results[1:]]) < 0.95
+    dist, err, _ = _drift(gt[::4], np.array([r.T_world_from_base for r in results]))
+    assert err < 0.01 * dist
+    plain = [Odometry().register_frame(f) for f in fast[:3]]
+    assert all(r.n_registered == r.n_points for r in plain)
+    ref = Odometry(view=view)
+    ref.add_static_points(np.vstack([transform(g, f) for g, f in zip(gt[::4], fast)]))
+    assert all(r.n_registered == r.n_points for r in [ref.register_frame(f) for f in fast[:3]])
+
+
+def test_fast_random_row_drifts_below_one_percent(tmp_path):
+    """A random row driven at 0.36 m/s and 6 frames/s (6 cm per frame; ``--scene random --seed 7``): end-point drift
+    below 1 % of the 3 m driven (issue 11). Registering the frame's new ground too gave 1.21 %."""
+    from fruittrack.cli import main
+    from fruittrack.evaluation.run import load_session
+    from fruittrack.evaluation.trajectory import evaluate_trajectory
+
+    sim = tmp_path / "sim"
+    assert main(["-q", "simulate", str(sim), "--sessions", "1", "--seed", "7", "--regime", "easy", "--scene",
+                 "random", "--no-contact-sheet", "--set", "simulation.row_length_m=3", "--set", NO_MOT]) == 0
+    gate = json.loads((sim / "scene.json").read_text())["depth_gate"]
+    assert main(["-q", "map", str(sim / "session_0"), "--out", str(tmp_path / "map"), "--segmenter", "masks",
+                 "--set", f"dataset.depth_min_m={gate['suggested_depth_min_m']}",
+                 "--set", f"dataset.depth_max_m={gate['suggested_depth_max_m']}"]) == 0
+    s = load_session(sim / "session_0", tmp_path / "map", rows=None)
+    r = evaluate_trajectory(s.gt_poses, s.pred_poses)
+    assert r.path_length_m > 2.9 and len(s.pred_poses) < 60
+    assert r.drift_percent < 1.0
 
 
 # ------------------------------------------------------------------------------------------ robustness

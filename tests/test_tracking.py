@@ -106,6 +106,22 @@ def test_adaptive_gate_tukey_fence_with_floor():
     assert adaptive_gate(d * 10, 0.2345, 10) == 0.2345
 
 
+def test_distance_ratio_leaves_a_fruit_with_a_close_rival_unmatched():
+    from fruittrack.association import distinct_pairs
+
+    cost = np.array([[0.05, 0.06], [0.30, 0.02]])
+    assert distinct_pairs(cost, [(0, 0), (1, 1)], 1.0) == [(0, 0), (1, 1)]
+    # row 0's rival (0.06) is within 1/0.7 of its pair (0.05); pair (1, 1) has no rival nearer than 0.06 / 0.02
+    assert distinct_pairs(cost, [(0, 0), (1, 1)], 0.7) == [(1, 1)]
+    assert distinct_pairs(cost[:1, :1], [(0, 0)], 0.5) == [(0, 0)]  # nothing to compare with
+    ref_ids, ref_c = np.array([1, 2]), np.array([[0.0, 0, 0], [0.12, 0, 0]])
+    for ratio, expect in ((1.0, {1: "matched"}), (0.7, {3: "new"})):
+        a = InterSessionAssociator(ref_ids, ref_c, 0.2345, 0.07, max_distance_ratio=ratio)
+        a.step(obs(0, [[0.05, 0, 0]]))  # 5 cm from fruit 1, 7 cm from fruit 2
+        res = a.finish()
+        assert res.status == expect and a.n_ambiguous == (ratio < 1)
+
+
 def test_ripeness_hue_and_one_way_ripening_refuses_green_successor():
     from fruittrack.tracking import ripeness_hue_deg
 

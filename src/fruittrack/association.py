@@ -9,9 +9,10 @@ Two rules, selected by ``association.final_assignment``:
 - ``hungarian`` (default): the current session is tracked on its own (Sec. III-B), and at the end of the session
   whole tracks are assigned one-to-one to reference fruits by minimum total centroid distance within the wide gate
   (Kuhn's Hungarian method), so no reference id can end up on two fruits; fragments of one fruit (never seen in the
-  same frame, centroids within the intra-session gate) share an id. With ``adaptive_gate`` the wide gate is then
-  narrowed to the displacements this pair of sessions actually shows (see :func:`adaptive_gate`), and pairs
-  whose colour went back from ripe towards green are refused (fruits ripen one way).
+  same frame, centroids within the intra-session gate) share an id. With ``adaptive_gate`` (default) the wide gate is
+  then narrowed to the displacements this pair of sessions actually shows (see :func:`adaptive_gate`), pairs
+  whose colour went back from ripe towards green are refused (fruits ripen one way) and, with
+  ``max_distance_ratio`` below 1, pairs with a rival about as close are left unmatched (:func:`distinct_pairs`).
 """
 
 from __future__ import annotations
@@ -73,13 +74,27 @@ def adaptive_gate(distances: np.ndarray, gate: float, min_pairs: int, floor: flo
     return float(min(gate, max(floor, q3 + 3.0 * (q3 - q1))))
 
 
+def distinct_pairs(cost: np.ndarray, pairs: list[tuple[int, int]], ratio: float) -> list[tuple[int, int]]:
+    """Lowe's ratio test on assigned pairs: ``(i, j)`` is kept only when ``cost[i, j]`` is below ``ratio`` times the
+    next-cheapest cost of row ``i`` and of column ``j``, i.e. when no other fruit lies about as close. ``ratio >= 1``
+    keeps every pair."""
+    if ratio >= 1.0:
+        return list(pairs)
+    kept = []
+    for i, j in pairs:
+        others = np.concatenate([np.delete(cost[i], j), np.delete(cost[:, j], i)])
+        if not len(others) or cost[i, j] < ratio * others.min():
+            kept.append((i, j))
+    return kept
+
+
 class InterSessionAssociator:
     """Per-frame ``step`` like the intra-session trackers; ``finish`` gives the final ids."""
 
     def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, ref_gate_m: float, gate_m: float,
                  update: str = "overwrite", final_assignment: str = "hungarian", merge: bool = True,
                  adaptive: bool = False, adaptive_min_pairs: int = 10, ref_hue_deg: np.ndarray | None = None,
-                 max_hue_regress_deg: float = 30.0):
+                 max_hue_regress_deg: float = 30.0, max_distance_ratio: float = 1.0):
         if final_assignment not in ("hungarian", "greedy"):
             raise ValueError(f"unknown final assignment {final_assignment!r}")
         self.ref_ids = np.asarray(ref_ids, np.int64)
@@ -91,6 +106,8 @@ class InterSessionAssociator:
         self.gate_used_m = ref_gate_m
         self.ref_hue_deg = None if ref_hue_deg is None else np.asarray(ref_hue_deg, np.float64)
         self.max_hue_regress_deg = max_hue_regress_deg
+        self.max_distance_ratio = max_distance_ratio
+        self.n_ambiguous = 0  # pairs left unmatched by the ratio test
         self.first_new_id = int(self.ref_ids.max()) + 1 if len(self.ref_ids) else 1
         if self.mode == "hungarian":
             self.session = Centers3DTracker(gate_m, update)
@@ -142,6 +159,12 @@ class InterSessionAssociator:
                 log.info("inter-session gate narrowed from %.3f m to %.3f m (Tukey fence on %d first matches)",
                          self.ref_gate_m, self.gate_used_m, len(pairs))
                 pairs = hungarian_gated(dist, self.gate_used_m)
+        kept = distinct_pairs(dist, pairs, self.max_distance_ratio)
+        self.n_ambiguous = len(pairs) - len(kept)
+        if self.n_ambiguous:
+            log.info("%d of %d inter-session pairs left as new: another fruit lies within %.2fx their distance",
+                     self.n_ambiguous, len(pairs), 1.0 / self.max_distance_ratio)
+        pairs = kept
         anchors = {tracks[r].id: int(self.ref_ids[c]) for r, c in pairs}
         joins = merge_fragments(tracks, self.gate_m, anchors) if self.merge else {}
         # every group of joined tracks takes the anchor's reference id, or a new id above all reference ids

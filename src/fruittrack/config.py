@@ -213,6 +213,12 @@ class OdometryConfig:
     # frame's radius) is below this fraction of the largest get no update and keep the guess, e.g. along a flat wall
     # of leaves. 0 = plain Gauss-Newton.
     min_eigen_ratio: Annotated[float, Range(0, 1, hi_open=True)] = 0.002
+    # Register only the points the previous frame had in its image and depth range. The rest is ground the map
+    # has not seen: its nearest map points lie on the map's border, behind it, and pull the estimate back along
+    # the motion, more so the more the camera moves per frame (random rows at 6 frames/s, 4-6 cm per frame:
+    # end-point drift 0.9-1.2 % -> 0.5-0.8 %). Everything is still integrated. Ignored while a reference map is
+    # registered against (it covers that ground too).
+    seen_points_only: bool = True
 
 
 @dataclass
@@ -301,17 +307,26 @@ class AssociationConfig:
     ref_gate_m: Pos = 0.2345
     # hungarian: one-to-one assignment of whole tracks at the end of the session; greedy: the paper's per-frame rule.
     final_assignment: Literal["hungarian", "greedy"] = "hungarian"
-    # Optionally narrow the gate to what this pair of sessions shows: after a first assignment, pairs farther
-    # than Q3 + 3 IQR of the matched displacements (Tukey's far-out fence) are refused, so a fruit that appeared
-    # near a harvested one does not inherit its id. Off by default: it also cuts true far movers, and the
-    # ripening order below separates new from harvested fruits without that cost. Needs adaptive_min_pairs.
-    adaptive_gate: bool = False
+    # Narrow the gate to what this pair of sessions shows: after a first assignment, pairs farther than Q3 + 3 IQR
+    # of the matched displacements (Tukey's far-out fence) are refused, so a young fruit that appeared near a
+    # harvested green one (which the ripening order below cannot tell apart) does not inherit its id. For
+    # gamma-like displacements (Lobefaro et al. 2025, Table V: std ~ mean) the fence lies near 4x the mean, so it
+    # cuts about 0.5 % of the true pairs; at 17 cm mean it stays above ref_gate_m and changes nothing. On true
+    # fruit positions of 20 random rows at 3 cm it lifts the worst precision from 93.6 to 95.6 %
+    # (benchmarks/association_ceiling.py). Needs adaptive_min_pairs first pairs.
+    adaptive_gate: bool = True
     adaptive_min_pairs: PosInt = 10
     # Fruits ripen (green -> yellow/orange -> red) and never turn back: a pair whose current colour is greener
     # than the reference colour by more than this many degrees of hue is refused (e.g. a young green fruit
     # beside the place of a harvested red one). Lighting moves hue by a few degrees; off for colourless data.
     ripening_order: bool = True
     max_hue_regress_deg: Annotated[float, Range(0, 360)] = 30.0
+    # Lowe's ratio test on the final pairs: a pair is kept only when its distance is below this times the distance
+    # to the next candidate of either fruit; the others get new ids. 1 = off (the paper keeps every pair in the
+    # gate). Lower it when a wrong id costs more than a lost one (growth curves). On true fruit positions of 20
+    # random rows (benchmarks/association_ceiling.py), 0.5 takes the mean precision from 98.9 to 99.6 % at 3 cm
+    # mean displacement (recall 98.7 -> 87.4 %) and from 63.5 to 90.7 % at 17 cm (recall 56.6 -> 23.7 %).
+    max_distance_ratio: Annotated[float, Range(0, 1, lo_open=True)] = 1.0
     # Between two visits a few days to weeks apart most fruits stay (the paper's rows: 80-90 %). When fewer than
     # this fraction of the fruits (of the smaller of the two sessions, each with at least min_fruits_to_judge)
     # get a reference id, the sessions do not show the same fruits (another row that looks alike, a wrong

@@ -68,6 +68,17 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([K[0, 0] * points_cam[:, 0] / z + K[0, 2], K[1, 1] * points_cam[:, 1] / z + K[1, 2]], axis=-1)
 
 
+def in_view(points_world: np.ndarray, T_world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+            depth_min_m: float, depth_max_m: float) -> np.ndarray:
+    """``(N,)`` bool: the points ``points_world (N,3)`` a pinhole camera at ``T_world_from_cam`` has inside its image
+    and its depth range (occlusion is not checked)."""
+    p = transform(invert(T_world_from_cam), np.asarray(points_world, np.float64).reshape(-1, 3))
+    ok = (p[:, 2] > depth_min_m) & (p[:, 2] < depth_max_m)
+    p[~ok, 2] = 1.0  # not projected: outside the depth range anyway
+    uv = project(p, K)
+    return ok & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+
+
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> np.ndarray:
     """Least-squares rigid (optionally similarity) transform T with dst ~ T @ src; src, dst (N,3)."""
     mu_s, mu_d = src.mean(0), dst.mean(0)

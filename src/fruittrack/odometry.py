@@ -67,6 +67,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import ConfigError
+from .geometry import in_view, transform
 
 if TYPE_CHECKING:  # pragma: no cover
     from .config import Config
@@ -427,7 +428,8 @@ class RegistrationResult:
     rmse_m: float = 0.0  # RMS nearest-neighbour distance of the inlier correspondences
     correction_m: float = 0.0  # translation of the correction guess -> estimate
     correction_deg: float = 0.0
-    n_points: int = 0  # points after downsampling (the ICP source)
+    n_points: int = 0  # points after downsampling
+    n_registered: int = 0  # of those, the ICP source: the ones the previous frame had in view (OdometryView)
     n_correspondences: int = 0  # correspondences within 3 sigma at the last iteration
     sigma_m: float = 0.0  # adaptive threshold used for this frame
     degenerate_dims: int = 0  # directions the frame's geometry did not constrain (kept at the guess)
@@ -435,6 +437,19 @@ class RegistrationResult:
     T_guess: np.ndarray = field(default_factory=lambda: np.eye(4))
     source_idx: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int64))  # into the input points
     accepted_idx: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int64))  # integrated, into input
+
+
+@dataclass(frozen=True)
+class OdometryView:
+    """What one frame of the camera sees: intrinsics ``K (3,3)``, image size in pixels, ``T_base_from_cam`` and the
+    depth range of the points the odometry registers."""
+
+    K: np.ndarray
+    width: int
+    height: int
+    T_base_from_cam: np.ndarray
+    depth_min_m: float
+    depth_max_m: float
 
 
 # --------------------------------------------------------------------------------------------- odometry
@@ -484,7 +499,7 @@ class Odometry:
                  rebuild_fraction: float = 0.2, workers: int = 1, max_consecutive_failures: int = 5,
                  nn_tolerance_m: float | None = None, voxel_sample: str = "random", seed: int = 0,
                  depth_noise_base_m: float = 0.0, depth_noise_quadratic_per_m: float = 0.0,
-                 min_eigen_ratio: float = 0.0):
+                 min_eigen_ratio: float = 0.0, view=None):
         for name, value in (("voxel_size_m", voxel_size_m), ("frame_voxel_size_m", frame_voxel_size_m),
                             ("local_map_radius_m", local_map_radius_m), ("initial_threshold_m", initial_threshold_m),
                             ("max_range_m", max_range_m), ("convergence_eps", convergence_eps),
@@ -511,6 +526,7 @@ class Odometry:
         self.depth_noise_base_m = float(depth_noise_base_m)
         self.depth_noise_quadratic_per_m = float(depth_noise_quadratic_per_m)
         self.min_eigen_ratio = float(min_eigen_ratio)
+        self.view = view
         self.last_degenerate_dims = 0
         self._frame_length_m = 1.0
         self.voxel_size_m = float(voxel_size_m)
@@ -650,7 +666,7 @@ class Odometry:
         source = pts_in[src_idx]
         frame = (pts_in[map_idx], map_idx)
         n = len(source)
-        res = RegistrationResult(guess.copy(), ok=True, n_points=n, sigma_m=sigma, T_guess=guess.copy(),
+        res = RegistrationResult(guess.copy(), ok=True, n_points=n, n_registered=n, sigma_m=sigma, T_guess=guess.copy(),
                                  source_idx=src_idx)
         t1 = time.perf_counter()
         self.stats["t_prepare"] += t1 - t0
@@ -663,8 +679,12 @@ class Odometry:
         if not trees:  # first frame: nothing to register against
             res.message = "empty map: pose set to the guess"
             return self._accept(res, frame, guess, guess)
+        w_noise = None if depth_m is None else self.noise_weights(np.asarray(depth_m, np.float64)[src_idx])
+        seen = self._seen_before(source, guess)
+        if seen is not None:
+            source, w_noise = source[seen], None if w_noise is None else w_noise[seen]
+            n = res.n_registered = len(source)
         try:
-            w_noise = None if depth_m is None else self.noise_weights(np.asarray(depth_m, np.float64)[src_idx])
             T, it, dist, n_corr = self._icp(source, guess, trees, 3.0 * sigma, self.kernel_factor * sigma, w_noise)
         except np.linalg.LinAlgError:
             return self._fail(res, "degenerate ICP system (correspondences do not constrain the pose)", frame)
@@ -691,6 +711,18 @@ class Odometry:
                                    f"{res.correction_deg:.2f} deg; limits {self.max_correction_m} m, "
                                    f"{self.max_correction_deg} deg)", frame)
         return self._accept(res, frame, guess, T)
+
+    def _seen_before(self, source: np.ndarray, guess: np.ndarray) -> np.ndarray | None:
+        """Mask of the source points (base frame, placed by ``guess``) that the previous frame had in view, or None
+        to register them all. The rest is new ground: its nearest map points lie on the map's border, behind, and
+        would pull the estimate back along the motion (the faster the robot, the more of the frame that is). Only
+        without a static map: a reference map also covers what this session has not seen yet."""
+        if self.view is None or not self.poses or (self._static is not None and self._static.n > 0):
+            return None
+        v = self.view
+        seen = in_view(transform(guess, source), self.poses[-1] @ v.T_base_from_cam, v.K, v.width, v.height,
+                       v.depth_min_m, v.depth_max_m)
+        return seen if int(seen.sum()) >= max(self.min_points, 1) and not seen.all() else None
 
     # ------------------------------------------------------------------ frame bookkeeping
 
@@ -1083,11 +1115,16 @@ def icp_voxel_sizes_m(cfg: "Config", gate_only: bool = False) -> tuple[float, fl
     return voxel, o.frame_voxel_size_m if o.frame_voxel_size_m is not None else 1.5 * voxel
 
 
-def make_odometry(cfg: "Config", T_init: np.ndarray | None = None, gate_only: bool = False) -> Odometry:
+def make_odometry(cfg: "Config", T_init: np.ndarray | None = None, gate_only: bool = False,
+                  camera=None) -> Odometry:
     """The odometry of ``cfg.odometry`` over the depth range of :func:`icp_depth_range_m` with the voxel sizes of
-    :func:`icp_voxel_sizes_m`."""
+    :func:`icp_voxel_sizes_m`; ``camera`` (a :class:`fruittrack.io.Camera`) for ``odometry.seen_points_only``."""
     o = cfg.odometry
-    max_range = icp_depth_range_m(cfg, gate_only)[1]
+    depth_min, max_range = icp_depth_range_m(cfg, gate_only)
+    view = None
+    if o.seen_points_only and camera is not None:
+        view = OdometryView(np.asarray(camera.K, np.float64), int(camera.width), int(camera.height),
+                            np.asarray(camera.T_base_from_cam, np.float64), depth_min, max_range)
     voxel, frame_voxel = icp_voxel_sizes_m(cfg, gate_only)
     return Odometry(
         voxel_size_m=voxel,
@@ -1109,6 +1146,7 @@ def make_odometry(cfg: "Config", T_init: np.ndarray | None = None, gate_only: bo
         depth_noise_base_m=o.depth_noise_base_m if o.depth_weighting else 0.0,
         depth_noise_quadratic_per_m=o.depth_noise_quadratic_per_m if o.depth_weighting else 0.0,
         min_eigen_ratio=o.min_eigen_ratio,
+        view=view,
     )
 
 

@@ -132,11 +132,11 @@ def prefetched(load: Callable[[int], tuple], n: int, ahead: int, timer: StageTim
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _make_odometry(cfg: Config, T_init: np.ndarray, gate_only: bool):
+def _make_odometry(cfg: Config, T_init: np.ndarray, gate_only: bool, camera):
     """The odometry, the maximum depth of the points it registers and its map voxel."""
     from .odometry import icp_depth_range_m, icp_voxel_sizes_m, make_odometry
 
-    return (make_odometry(cfg, T_init, gate_only), icp_depth_range_m(cfg, gate_only)[1],
+    return (make_odometry(cfg, T_init, gate_only, camera), icp_depth_range_m(cfg, gate_only)[1],
             icp_voxel_sizes_m(cfg, gate_only)[0])
 
 
@@ -185,7 +185,7 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker, T_world_fr
         stride_icp = icp_stride(cfg)
         from .odometry import make_feature_motion
 
-        odometry, icp_max_m, icp_voxel_m = _make_odometry(cfg, T_world_from_base0, gate_only)
+        odometry, icp_max_m, icp_voxel_m = _make_odometry(cfg, T_world_from_base0, gate_only, cam)
         features = make_feature_motion(cfg, cam)  # None unless odometry.initial_guess is "features"
         if static_points_world is not None and len(static_points_world):
             odometry.add_static_points(static_points_world)
@@ -408,7 +408,7 @@ def bootstrap_submaps(seq: Sequence, cfg: Config, gate_only: bool):
     segmenter = make_segmenter(cfg.segmentation, seq)
     d = cfg.dataset
     a = cfg.alignment
-    odo, icp_max_m, _ = _make_odometry(cfg, np.eye(4), gate_only)
+    odo, icp_max_m, _ = _make_odometry(cfg, np.eye(4), gate_only, seq.camera)
     features = make_feature_motion(cfg, seq.camera)
     clouds, near, fruit_obs, travel, last = [], [], [], 0.0, None
     n = min(len(seq), max(1, a.bootstrap_max_frames))
@@ -481,7 +481,8 @@ def make_associator(cfg: Config, ref):
         a = cfg.association
         return InterSessionAssociator(ref.fruits.ids, ref.fruits.centroids, a.ref_gate_m, t.gate_m, t.update,
                                       a.final_assignment, t.merge_fragments, a.adaptive_gate, a.adaptive_min_pairs,
-                                      ref.fruits.hue_deg if a.ripening_order else None, a.max_hue_regress_deg)
+                                      ref.fruits.hue_deg if a.ripening_order else None, a.max_hue_regress_deg,
+                                      a.max_distance_ratio)
     frames = read_reference_frames(ref.root, ref.poses, ref.stems)
     return Inter2DAssociator(t.method, frames, ref.fruits.ids, t.gate_px, t.min_iou, t.update)
 
@@ -527,6 +528,7 @@ def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrit
         health = {"bootstrap": boot_info, **reference.health(), "odometry": run.odometry_log}
         extra = {"matched": n_matched, "new": len(res.status) - n_matched, "missing": int(len(res.missing_ref_ids)),
                  "inter_session_gate_m": round(float(getattr(assoc, "gate_used_m", cfg.association.ref_gate_m)), 4),
+                 "ambiguous_left_new": int(getattr(assoc, "n_ambiguous", 0)),
                  "alignment": align_info, "registration": health, "reference": str(Path(ref_dir))}
         result = _finish_outputs(stage, run, seq, fruits, cfg, extra, Path(out))
         points, colors, labels = _read_back(stage)
