@@ -93,13 +93,18 @@ def test_bad_scene_settings_one_line_errors(tmp_path, capsys, item, needle):
 PINNED = {
     (0, "gt_fruits.csv"): "1f5a0cf66c007b40", (0, "gt_poses.txt"): "27223fc44ed190fa",
     (0, "gt_visibility.csv"): "b563e74d8412aeb0", (0, "gt_labels.txt"): "5a79a599456d6ca0",
-    (0, "gt_map.ply"): "f3c1b2beca190e24", (1, "gt_fruits.csv"): "c323319bc72dcd2f",
+    (1, "gt_fruits.csv"): "c323319bc72dcd2f",
     (1, "gt_poses.txt"): "018a8ad31bf712bb", (1, "gt_visibility.csv"): "346e615d6efc4e96",
-    (1, "gt_labels.txt"): "67b92016cd0674e1", (1, "gt_map.ply"): "2e554add70d069e1",
-    (1, "gt_T_scene_from_world.txt"): "937643aa32c5eac3",
-    (0, 2, "rgb"): "1e93dbcd6d58d1e5", (0, 2, "depth"): "99324bc73edb6bdd", (0, 2, "mask"): "d0a8db26f9f19fc1",
-    (1, 0, "rgb"): "6e8fae92e52d8b5d", (1, 0, "depth"): "e5b6e4ad5a5257b5", (1, 0, "mask"): "ed09c0b0a2d6cc70",
+    (1, "gt_labels.txt"): "67b92016cd0674e1", (1, "gt_T_scene_from_world.txt"): "937643aa32c5eac3",
+    (0, 2, "rgb"): "1e93dbcd6d58d1e5", (0, 2, "mask"): "d0a8db26f9f19fc1",
+    (1, 0, "rgb"): "6e8fae92e52d8b5d", (1, 0, "mask"): "ed09c0b0a2d6cc70",
 }
+# Ray-cast depths and the surface points built from them differ in the last bits between CPUs (Embree's SIMD
+# paths: the byte pins made on an Intel Xeon failed on an AMD EPYC for these four and held for the rest): pinned by
+# count and sum, to a tolerance far below any change of the scene.
+PINNED_SUMS = {(0, "gt_map.ply"): (2049, [263.6076, 1093.4395, 937.5396]),
+               (1, "gt_map.ply"): (2682, [242.1911, 1532.5057, 1222.536]),
+               (0, 2, "depth"): (13456, [16427.625]), (1, 0, "depth"): (13820, [16549.355])}
 
 
 def test_default_scene_unchanged(tmp_path):
@@ -124,6 +129,17 @@ def test_default_scene_unchanged(tmp_path):
             a = {"rgb": seq.read_rgb, "depth": seq.read_depth, "mask": seq.read_mask}[key[2]](key[1])
             got = _sha(np.ascontiguousarray(a).tobytes())
         assert got == want, key
+    for key, (n, sums) in PINNED_SUMS.items():
+        seq_dir = out / f"session_{key[0]}"
+        if len(key) == 2:
+            import open3d as o3d
+
+            values = np.asarray(o3d.io.read_point_cloud(str(seq_dir / key[1])).points)
+        else:
+            d = Sequence(seq_dir).read_depth(key[1])
+            values = d[d > 0][:, None]
+        assert abs(len(values) - n) <= 0.001 * n, key
+        np.testing.assert_allclose(values.sum(axis=0), sums, atol=0.05, err_msg=str(key))
     info = json.loads((out / "scene.json").read_text())
     assert info["scene"] == "default" and info["settings"] == {}
     cfg = load_config(out / "config.yaml")

@@ -9,7 +9,7 @@ Two rules, selected by ``association.final_assignment``:
 - ``hungarian`` (default): the current session is tracked on its own (Sec. III-B), and at the end of the session
   whole tracks are assigned one-to-one to reference fruits by minimum total centroid distance within the wide gate
   (Kuhn's Hungarian method), so no reference id can end up on two fruits; fragments of one fruit (never seen in the
-  same frame, centroids within the intra-session gate) share an id. With ``adaptive_gate`` (default) the wide gate is
+  same frame, centroids within the intra-session gate) share an id. With ``adaptive_gate`` the wide gate is
   then narrowed to the displacements this pair of sessions actually shows (see :func:`adaptive_gate`), pairs
   whose colour went back from ripe towards green are refused (fruits ripen one way) and, with
   ``max_distance_ratio`` below 1, pairs with a rival about as close are left unmatched (:func:`distinct_pairs`).

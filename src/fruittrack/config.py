@@ -307,14 +307,16 @@ class AssociationConfig:
     ref_gate_m: Pos = 0.2345
     # hungarian: one-to-one assignment of whole tracks at the end of the session; greedy: the paper's per-frame rule.
     final_assignment: Literal["hungarian", "greedy"] = "hungarian"
-    # Narrow the gate to what this pair of sessions shows: after a first assignment, pairs farther than Q3 + 3 IQR
-    # of the matched displacements (Tukey's far-out fence) are refused, so a young fruit that appeared near a
-    # harvested green one (which the ripening order below cannot tell apart) does not inherit its id. For
-    # gamma-like displacements (Lobefaro et al. 2025, Table V: std ~ mean) the fence lies near 4x the mean, so it
-    # cuts about 0.5 % of the true pairs; at 17 cm mean it stays above ref_gate_m and changes nothing. On true
-    # fruit positions of 20 random rows at 3 cm it lifts the worst precision from 93.6 to 95.6 %
-    # (benchmarks/association_ceiling.py). Needs adaptive_min_pairs first pairs.
-    adaptive_gate: bool = True
+    # Optionally narrow the gate to what this pair of sessions shows: after a first assignment, pairs farther than
+    # Q3 + 3 IQR of the matched displacements (Tukey's far-out fence, about 4x the mean for gamma-like
+    # displacements; Lobefaro et al. 2025, Table V: std ~ mean) are refused, so a young fruit that appeared near a
+    # harvested green one (which the ripening order below cannot tell apart) does not inherit its id. It trades
+    # recall for precision, about evenly: on true fruit positions of 20 random rows at 3 cm mean displacement
+    # (benchmarks/association_ceiling.py) the worst precision goes from 93.6 to 95.6 % and the worst recall from
+    # 95.7 to 93.5 %; on a test row it cut a true pair that had moved 14.8 cm (fence 10.4 cm, 22 pairs). Off by
+    # default, as in the paper: real rows mix still and handled plants, whose far movers it would cut. At 17 cm
+    # mean the fence stays above ref_gate_m. Needs adaptive_min_pairs first pairs.
+    adaptive_gate: bool = False
     adaptive_min_pairs: PosInt = 10
     # Fruits ripen (green -> yellow/orange -> red) and never turn back: a pair whose current colour is greener
     # than the reference colour by more than this many degrees of hue is refused (e.g. a young green fruit
