@@ -485,6 +485,8 @@ class Odometry:
       map voxels; 0 = exact).
     * ``voxel_sample``: "random" (default; one point per voxel drawn with a generator seeded by ``seed``) or "first"
       (the first point in input order, the reference's).
+    * ``view``: an :class:`OdometryView`; with it only the points the previous frame had in view are registered
+      (``odometry.seen_points_only``), all are integrated.
     """
 
     def __init__(self, voxel_size_m: float = 0.01, frame_voxel_size_m: float = 0.015, max_points_per_voxel: int = 5,
@@ -499,7 +501,7 @@ class Odometry:
                  rebuild_fraction: float = 0.2, workers: int = 1, max_consecutive_failures: int = 5,
                  nn_tolerance_m: float | None = None, voxel_sample: str = "random", seed: int = 0,
                  depth_noise_base_m: float = 0.0, depth_noise_quadratic_per_m: float = 0.0,
-                 min_eigen_ratio: float = 0.0, view=None):
+                 min_eigen_ratio: float = 0.0, view: OdometryView | None = None):
         for name, value in (("voxel_size_m", voxel_size_m), ("frame_voxel_size_m", frame_voxel_size_m),
                             ("local_map_radius_m", local_map_radius_m), ("initial_threshold_m", initial_threshold_m),
                             ("max_range_m", max_range_m), ("convergence_eps", convergence_eps),
@@ -666,8 +668,8 @@ class Odometry:
         source = pts_in[src_idx]
         frame = (pts_in[map_idx], map_idx)
         n = len(source)
-        res = RegistrationResult(guess.copy(), ok=True, n_points=n, n_registered=n, sigma_m=sigma, T_guess=guess.copy(),
-                                 source_idx=src_idx)
+        res = RegistrationResult(guess.copy(), ok=True, n_points=n, n_registered=n, sigma_m=sigma,
+                                 T_guess=guess.copy(), source_idx=src_idx)
         t1 = time.perf_counter()
         self.stats["t_prepare"] += t1 - t0
         if n < max(self.min_points, 1):
