@@ -1,7 +1,12 @@
-"""Shared fixtures: small simulated two-session rows, rendered once per test session."""
+"""Shared fixtures: small simulated two-session rows, rendered once per test run (shared by the xdist workers)."""
 
 from __future__ import annotations
 
+import fcntl
+import os
+import pickle
+import shutil
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -22,12 +27,48 @@ def small_sim_config(noise: bool = True):
     return cfg
 
 
+# --------------------------------------------------------------------------------------------- shared fixtures
+
+
+def _shared_root(tmp_path_factory) -> Path:
+    """A folder of this test run that every xdist worker sees (the workers' base temp folders sit side by side)."""
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "shared"
+    root.mkdir(exist_ok=True)
+    return root
+
+
+@contextmanager
+def _locked(path: Path):
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def shared_once(tmp_path_factory, name: str, build):
+    """``build(folder)`` once per test run, whichever worker asks first; the others wait and reuse the folder and
+    the (pickled) value ``build`` returned. A build that failed (no done marker) is redone from scratch."""
+    root = _shared_root(tmp_path_factory)
+    folder, done = root / name, root / f"{name}.done"
+    with _locked(root / f"{name}.lock"):
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            done.write_bytes(pickle.dumps(build(folder)))
+        return pickle.loads(done.read_bytes())
+
+
 def _simulate(tmp_path_factory, name: str, noise: bool) -> list[Path]:
     from fruittrack.simulation import simulate
 
-    out = tmp_path_factory.mktemp(name) / "sim"
-    return simulate(out, small_sim_config(noise), sessions=2, seed=SIM_SEED, frames=SIM_FRAMES, regime=None,
-                    contact_sheet=False, overwrite=False, progress=None)
+    def build(folder: Path) -> list[Path]:
+        return simulate(folder / "sim", small_sim_config(noise), sessions=2, seed=SIM_SEED, frames=SIM_FRAMES,
+                        regime=None, contact_sheet=False, overwrite=False, progress=None)
+
+    return shared_once(tmp_path_factory, name, build)
 
 
 @pytest.fixture(scope="session")
@@ -40,3 +81,17 @@ def sim_pair(tmp_path_factory) -> list[Path]:
 def sim_pair_clean(tmp_path_factory) -> list[Path]:
     """As ``sim_pair`` but without sensor noise (exact depth, no holes, no colour noise)."""
     return _simulate(tmp_path_factory, "sim_pair_clean", noise=False)
+
+
+@pytest.fixture(scope="session")
+def sim_pair_map(sim_pair, tmp_path_factory) -> Path:
+    """``fruittrack map`` of ``sim_pair[0]`` at the default configuration (read only: the map tests and the reference
+    of the associate tests)."""
+    from fruittrack.config import load_config
+    from fruittrack.pipeline import run_map
+
+    def build(folder: Path) -> Path:
+        run_map(sim_pair[0], folder / "map0", load_config())
+        return folder / "map0"
+
+    return shared_once(tmp_path_factory, "sim_pair_map", build)

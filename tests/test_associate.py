@@ -18,10 +18,8 @@ from helpers import DATA, NO_MOT, ate_in_reference_frame, association_scores, id
 
 
 @pytest.fixture(scope="module")
-def ref_map(sim_pair, tmp_path_factory):
-    out = tmp_path_factory.mktemp("ref") / "map0"
-    run_map(sim_pair[0], out, load_config())
-    return out
+def ref_map(sim_pair_map):
+    return sim_pair_map  # run_map(sim_pair[0], load_config()), shared with test_map_pipeline
 
 
 @pytest.fixture(scope="module")

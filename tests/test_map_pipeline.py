@@ -19,10 +19,9 @@ from helpers import DATA, id_votes
 
 
 @pytest.fixture(scope="module")
-def mapped(sim_pair, tmp_path_factory):
-    out = tmp_path_factory.mktemp("map") / "s0"
-    res = run_map(sim_pair[0], out, load_config())
-    return sim_pair[0], out, res
+def mapped(sim_pair, sim_pair_map):
+    """run_map(sim_pair[0], load_config()), built once per run (the associate tests take it as their reference)."""
+    return sim_pair[0], sim_pair_map
 
 
 def final_position_error(seq_dir, out):
@@ -34,7 +33,7 @@ def final_position_error(seq_dir, out):
 
 
 def test_masks_segmenter_one_id_per_fruit_and_low_drift(mapped):
-    seq_dir, out, res = mapped
+    seq_dir, out = mapped
     gt2pred, pred2gt = id_votes(seq_dir, out)
     seen3 = [g for g, c in gt2pred.items() if sum(c.values()) >= 3]
     one_id = [g for g in seen3 if len(gt2pred[g]) == 1]
@@ -46,7 +45,7 @@ def test_masks_segmenter_one_id_per_fruit_and_low_drift(mapped):
 
 
 def test_outputs_are_complete_and_consistent(mapped):
-    seq_dir, out, res = mapped
+    seq_dir, out = mapped
     for name in ("map.ply", "map.npz", "poses.txt", "fruits.csv", "config.yaml", "summary.json", "map.png"):
         assert (out / name).is_file(), name
     seq = Sequence(seq_dir)
@@ -65,7 +64,7 @@ def test_map_keeps_the_fruit_gate_while_the_icp_sees_further(mapped):
     """The ICP registers points up to odometry.depth_max_m (2 m: the next row at 1.6 m), the labelled map holds only
     those inside the fruit gate (0.4-1.0 m): every map point lies within 1.0 m (+ one voxel) of the camera along its
     optical axis in some frame, and the next row is absent."""
-    seq_dir, out, _ = mapped
+    seq_dir, out = mapped
     seq, m = Sequence(seq_dir), read_map_output(out)
     T_world_from_cam = m.poses @ seq.camera.T_base_from_cam
     R, t = T_world_from_cam[:, :3, :3], T_world_from_cam[:, :3, 3]
@@ -82,7 +81,7 @@ def test_map_keeps_the_fruit_gate_while_the_icp_sees_further(mapped):
 
 
 def test_deterministic_outputs(sim_pair, mapped, tmp_path):
-    seq_dir, out, _ = mapped
+    seq_dir, out = mapped
     out2 = tmp_path / "again"
     run_map(seq_dir, out2, load_config())
     for name in ("map.ply", "poses.txt", "fruits.csv"):
@@ -210,7 +209,7 @@ def test_prefetched_keeps_order_propagates_errors_and_stops_early():
 def test_denser_map_stride_keeps_the_icp_points(mapped, tmp_path):
     """dataset.image_stride 4 densifies the labelled map; the ICP keeps odometry.image_stride (8): the same points,
     so the same poses to the last bit, and more of the map's 1 cm voxels filled."""
-    seq_dir, out, _ = mapped
+    seq_dir, out = mapped
     dense = tmp_path / "dense"
     run_map(seq_dir, dense, load_config(None, ["dataset.image_stride=4"]))
     assert (dense / "poses.txt").read_bytes() == (out / "poses.txt").read_bytes()
