@@ -1,4 +1,5 @@
-"""Shared fixtures: small simulated two-session rows, rendered once per test run (shared by the xdist workers)."""
+"""Shared fixtures: small simulated two-session rows, rendered once per test run (shared by the xdist workers), and
+the order and grouping that ``scripts/test.sh`` (``--dist loadgroup``) schedules the tests in."""
 
 from __future__ import annotations
 
@@ -95,3 +96,52 @@ def sim_pair_map(sim_pair, tmp_path_factory) -> Path:
         return folder / "map0"
 
     return shared_once(tmp_path_factory, "sim_pair_map", build)
+
+
+# --------------------------------------------------------------------------------------------- scheduling
+
+# ``scripts/test.sh`` runs ``--dist loadgroup --no-loadscope-reorder``: a work unit is a module (the default group
+# below, so that its module fixtures are built once) or a group of its own, handed to the workers in the order of
+# UNITS (the longest first, so that no worker is left with a long unit at the end; the rest in file order).
+# Tests that share an expensive fixture stay in one group; the associate scenes share none, so they spread.
+GROUPS = {
+    "tests/test_associate.py::test_easy_regime_masks_precision_recall": "associate_easy_pair",
+    "tests/test_associate.py::test_associations_csv_statuses": "associate_easy_pair",
+    "tests/test_associate.py::test_trajectory_in_reference_frame": "associate_sim_pair",
+    "tests/test_associate.py::test_reference_far_points_anchor_the_later_session": "associate_sim_pair",
+    "tests/test_associate.py::test_unrelated_sequence_is_refused": "associate_sim_pair",
+    "tests/test_associate.py::test_real_orchard_hour_later_keeps_all_ids": "associate_orchard",
+    "tests/test_associate_scenes.py::test_bootstrap_search_recovers_large_start_offset": "associate_start_offset",
+    "tests/test_associate_scenes.py::test_three_sessions_chain": "associate_chain",
+    "tests/test_associate_scenes.py::test_redrawn_leaves_and_far_next_row_keep_the_ids": "associate_redrawn",
+    "tests/test_associate_scenes.py::test_session_of_another_aisle_is_refused": "associate_aisle",
+}
+# The measured order (CPU seconds, longest first). sim_pair is rendered inside test_simulation (second unit) and
+# next needed by the sixth, so no worker waits for it.
+UNITS = [
+    "associate_redrawn",  # 85
+    "tests/test_simulation.py",  # 70
+    "associate_easy_pair",  # 65
+    "associate_start_offset",  # 48
+    "associate_aisle",  # 43
+    "associate_sim_pair",  # 36 (with sim_pair_map)
+    "associate_chain",  # 29
+    "tests/test_alignment.py", "tests/test_map_pipeline.py", "tests/test_monocular.py", "tests/test_organs.py",
+    "tests/test_dataloaders.py", "tests/test_fuzz.py", "tests/test_registration.py", "tests/test_odometry.py",
+    "tests/test_count_cli.py", "tests/test_scenes.py", "tests/test_emulator.py", "associate_orchard",
+]
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "xdist_group(name): tests/conftest.py's work units (pytest-xdist)")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {u: i for i, u in enumerate(UNITS)}
+    groups = {}
+    for item in items:
+        nodeid = item.nodeid.split("[")[0]
+        group = GROUPS.get(nodeid, item.nodeid.split("::")[0])
+        groups[item.nodeid] = group
+        item.add_marker(pytest.mark.xdist_group(group))
+    items.sort(key=lambda it: rank.get(groups[it.nodeid], len(rank)))  # stable: file order within and after
