@@ -31,12 +31,15 @@ def associated(sim_pair, ref_map, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def easy_pair(tmp_path_factory):
-    """A 4 m row (300 frames per session) in the easy regime: enough fruits that one error is not 6 %."""
+    """A 4 m row in the easy regime: enough fruits that one error is not 6 %. Driven at 6 frames/s (121 frames per
+    session, 3.3 cm per frame; the scene family draws 6-30 frames/s) instead of 15 (301 frames): the same row and
+    fruits, each seen in fewer frames, under the same bounds."""
     from fruittrack.simulation import simulate
 
     root = tmp_path_factory.mktemp("easy")
-    sessions = simulate(root / "sim", load_config(None, ["simulation.row_length_m=4.0", NO_MOT]), sessions=2, seed=0,
-                        frames=None, regime="easy", contact_sheet=False, overwrite=False, progress=None)
+    sessions = simulate(root / "sim", load_config(None, ["simulation.row_length_m=4.0", "simulation.fps=6", NO_MOT]),
+                        sessions=2, seed=0, frames=None, regime="easy", contact_sheet=False, overwrite=False,
+                        progress=None)
     run_map(sessions[0], root / "ref", load_config())
     run_associate(root / "ref", sessions[1], root / "cur", load_config())
     return sessions, root / "ref", root / "cur"

@@ -1,6 +1,6 @@
 """End-to-end ``fruittrack associate`` on scenes of their own (issue 11): a large start offset, a chain of three
-sessions, redrawn leaves with the next row out of range, another aisle. Apart from test_associate.py so that the
-two halves run in parallel (``pytest -n``)."""
+sessions, redrawn leaves with the next row out of range, another aisle. Each test is a work unit of its own
+(tests/conftest.py), so they spread over the workers."""
 
 from __future__ import annotations
 
@@ -14,6 +14,14 @@ from fruittrack.io import Sequence
 from fruittrack.pipeline import run_associate, run_map
 
 from helpers import NO_MOT, ate_in_reference_frame, association_scores, id_votes, majority
+
+# The chain and the other aisle's sessions are driven at 6 frames/s (3.3 cm per frame; the scene family draws 6-30
+# frames/s) instead of 15: the same scenes and travel in 2/5 of the frames, under the same bounds. Kept at 15
+# frames/s, where fewer frames would make the test less sensitive: the start offset (from 80 frames a too small
+# search radius leaves an ambiguity that 33 frames at 6/s do not show), the redrawn leaves (the per-frame coupling
+# to the reference that loses the session there moves the trajectory by 5 cm at 15 frames/s, 1 cm at 6) and the
+# other aisle's reference (from a 6 frames/s reference the refusal takes the ambiguity branch, not the no-fit one).
+FPS = "simulation.fps=6"
 
 
 def test_bootstrap_search_recovers_large_start_offset(tmp_path):
@@ -39,8 +47,8 @@ def test_bootstrap_search_recovers_large_start_offset(tmp_path):
 def test_three_sessions_chain(tmp_path):
     from fruittrack.simulation import simulate
 
-    sessions = simulate(tmp_path / "chain", load_config(None, [NO_MOT]), sessions=3, seed=5, frames=70, regime="easy",
-                        contact_sheet=False, overwrite=False, progress=None)
+    sessions = simulate(tmp_path / "chain", load_config(None, [NO_MOT, FPS]), sessions=3, seed=5, frames=29,
+                        regime="easy", contact_sheet=False, overwrite=False, progress=None)  # 0.93 m, as 70 at 15/s
     m0, a1, a2 = tmp_path / "m0", tmp_path / "a1", tmp_path / "a2"
     run_map(sessions[0], m0, load_config())
     run_associate(m0, sessions[1], a1, load_config())
@@ -82,8 +90,8 @@ def test_session_of_another_aisle_is_refused(tmp_path, capsys):
 
     ref_sim = simulate(tmp_path / "a", load_config(None, ["simulation.row_length_m=1.5", NO_MOT]), sessions=1, seed=2,
                        frames=None, regime="easy", contact_sheet=False, overwrite=False, progress=None)
-    other = simulate(tmp_path / "b", load_config(None, ["simulation.row_length_m=1.5", NO_MOT, "simulation.pipes=false",
-                                                        "simulation.second_row=false",
+    other = simulate(tmp_path / "b", load_config(None, ["simulation.row_length_m=1.5", NO_MOT, FPS,
+                                                        "simulation.pipes=false", "simulation.second_row=false",
                                                         "simulation.camera_distance_m=0.75"]),
                      sessions=2, seed=7, frames=None, regime="easy", contact_sheet=False, overwrite=False,
                      progress=None)
