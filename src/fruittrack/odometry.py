@@ -67,7 +67,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import ConfigError
-from .geometry import in_view, transform
+from .geometry import in_view
 
 if TYPE_CHECKING:  # pragma: no cover
     from .config import Config
@@ -722,8 +722,9 @@ class Odometry:
         if self.view is None or not self.poses or (self._static is not None and self._static.n > 0):
             return None
         v = self.view
-        seen = in_view(transform(guess, source), self.poses[-1] @ v.T_base_from_cam, v.K, v.width, v.height,
-                       v.depth_min_m, v.depth_max_m)
+        # the previous camera in this frame's base frame as the guess places it: one transform of the points
+        T_base_from_prevcam = _inv(guess) @ self.poses[-1] @ v.T_base_from_cam
+        seen = in_view(source, T_base_from_prevcam, v.K, v.width, v.height, v.depth_min_m, v.depth_max_m)
         return seen if int(seen.sum()) >= max(self.min_points, 1) and not seen.all() else None
 
     # ------------------------------------------------------------------ frame bookkeeping
