@@ -23,7 +23,8 @@ TIMING_WORDS = ("time", "_ms", "fps", "seconds", "elapsed", "duration", "wall", 
 
 
 def ft(*args: str) -> None:
-    subprocess.run([sys.executable, "-m", "fruittrack.cli", "-q", *args], check=True)
+    # the CLI's result lines (with measured frames/s) go to stderr: stdout is the digest only
+    subprocess.run([sys.executable, "-m", "fruittrack.cli", "-q", *args], check=True, stdout=sys.stderr)
 
 
 def _strip(obj):
