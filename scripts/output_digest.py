@@ -12,14 +12,19 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FRUITTRACK_SHARED", ROOT.parent / "shared")) / "data"
-TIMING_WORDS = ("time", "_ms", "fps", "seconds", "elapsed", "duration", "wall", "cpu", "memory", "rss", "started",
-                "finished", "date", "version", "machine", "host")
+# keys whose "_"-separated words include one of these are measured, not computed
+TIMING_WORDS = {"time", "runtime", "ms", "fps", "hz", "seconds", "elapsed", "duration", "wall", "cpu", "memory", "rss",
+                "peak", "started", "finished", "date", "version", "machine", "host"}
+TEXT = {".json", ".md", ".ini", ".yaml", ".txt", ".csv"}
+# the per-stage milliseconds of metrics.md; seqinfo.ini of eval's MOT files carries the measured frame rate
+STAGE_LIST = re.compile(r"\bread \d|^frameRate=")
 
 
 def ft(*args: str) -> None:
@@ -29,14 +34,18 @@ def ft(*args: str) -> None:
 
 def _strip(obj):
     if isinstance(obj, dict):
-        return {k: _strip(v) for k, v in obj.items() if not any(w in k.lower() for w in TIMING_WORDS)}
+        return {k: _strip(v) for k, v in obj.items() if not TIMING_WORDS & set(k.lower().split("_"))}
     if isinstance(obj, list):
         return [_strip(v) for v in obj]
     return obj
 
 
-def digest(path: Path) -> str:
+def digest(path: Path, out: Path) -> str:
     data = path.read_bytes()
+    if path.suffix in TEXT:  # outputs name the output folder: make them comparable across folders
+        data = data.replace(str(out.resolve()).encode(), b"OUT").replace(str(out).encode(), b"OUT")
+    if path.suffix in (".md", ".ini"):
+        data = b"\n".join(line for line in data.split(b"\n") if not STAGE_LIST.search(line.decode("utf-8", "replace")))
     if path.suffix == ".json":
         try:
             data = json.dumps(_strip(json.loads(data)), sort_keys=True).encode()
@@ -69,7 +78,7 @@ def main(out: Path) -> None:
     ft("eval", str(s0), "--pred", str(out / "video"), "--out", str(out / "eval_video"), "--overwrite")
     for p in sorted(out.rglob("*")):
         if p.is_file() and not p.is_relative_to(sim) and p.suffix != ".log":
-            print(f"{digest(p)}  {p.relative_to(out)}")
+            print(f"{digest(p, out)}  {p.relative_to(out)}")
 
 
 if __name__ == "__main__":
