@@ -93,11 +93,31 @@ def test_database_cma_gate_and_one_to_one():
     inst = db.instances()
     np.testing.assert_allclose(inst.positions[0], np.mean(obs, axis=0), atol=1e-12)  # Eq. (7) = running mean
     assert inst.n_observations.tolist() == [3, 3]
-    # Two observations of one frame never share an instance: the nearer one takes it, the other is new.
-    ids = db.associate(3, np.stack([a + [0.001, 0, 0], a + [0.02, 0, 0]]))
+    # Two observations of one frame (farther apart than the gate: two fruits) never share an instance: the
+    # nearer one takes it, the other is new.
+    ids = db.associate(3, np.stack([a + [-0.026, 0, 0], a + [0.026, 0, 0]]))
     assert ids[0] == 1 and ids[1] == 3
     # Beyond the gate: a new instance.
     assert db.associate(4, (a + [-0.06, 0, 0])[None]).tolist() == [4]
+    # Two observations of one frame within the gate of each other are one fruit detected twice: the larger one
+    # is associated, the other takes its id and adds no observation.
+    n_before = db.instances().n_observations.copy()
+    ids = db.associate(5, np.stack([a + [0.02, 0, 0], a + [0.0, 0.01, 0]]), np.array([0.03, 0.08]))
+    assert ids.tolist() == [1, 1]
+    after = db.instances()
+    assert len(after) == 4 and after.n_observations[0] == n_before[0] + 1
+    assert after.frames[0][-1] == 5
+
+
+def test_same_fruit_in_frame_keeps_the_largest_of_a_cluster():
+    from fruittrack.counting.database import same_fruit_in_frame
+
+    p = np.array([[0.0, 0, 0], [0.04, 0, 0], [0.08, 0, 0], [0.5, 0, 0]])
+    # 0-1 and 1-2 within 0.05 m; 1 is the largest: 0 and 2 are its duplicates, 3 stands alone
+    assert same_fruit_in_frame(p, np.array([0.05, 0.09, 0.06, 0.07]), 0.05) == {0: 1, 2: 1}
+    # unknown sizes rank last; ties by index: 0 keeps, 1 is its duplicate, 2 is 0.08 m from 0 (kept chain: 2 -> 1 -> 0)
+    assert same_fruit_in_frame(p, np.full(4, np.nan), 0.05) == {1: 0, 2: 0}
+    assert same_fruit_in_frame(p[:1], np.zeros(1), 0.05) == {}
 
 
 def test_confirmation_prunes_instances_seen_fewer_than_n_min_times():
@@ -262,10 +282,12 @@ def test_field_count_evaluation_by_cause():
     assert (r.gt_count, r.pred_count, r.matched, r.misses) == (5, 8, 4, 1)
     assert (r.double_counts, r.double_within_gate, r.double_beyond_gate) == (2, 1, 1)
     assert (r.false_positives, r.ignored) == (1, 1)
-    assert r.count_error == pytest.approx(3 / 5) and r.accuracy == pytest.approx(0.4)
-    # Cells (2 m): x in [0,2): GT 4, counted 6 -> |2|/4; [2,4): GT 1, counted 1; [4,6): GT 0, counted 1.
-    assert r.density_mae_per_m2 == pytest.approx((2 / 4 + 0) / 2)
-    assert r.density_mae_all_cells_per_m2 == pytest.approx((2 / 4 + 0 + 1 / 4) / 3)
+    # the ignored one is neither right nor wrong: (8 - 1 - 5) / 5
+    assert r.count_error == pytest.approx(2 / 5) and r.accuracy == pytest.approx(0.6)
+    # Cells (2 m), without the ignored fruit: x in [0,2): GT 4, counted 6 -> |2|/4; [2,4): GT 1, counted 0;
+    # [4,6): GT 0, counted 1.
+    assert r.density_mae_per_m2 == pytest.approx((2 / 4 + 1 / 4) / 2)
+    assert r.density_mae_all_cells_per_m2 == pytest.approx((2 / 4 + 1 / 4 + 1 / 4) / 3)
 
 
 def test_merge_tolerates_a_few_shared_frames_when_asked():

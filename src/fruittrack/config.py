@@ -536,8 +536,13 @@ class CountingConfig:
     gate_fraction_of_diameter: float = 0.9
     # None: gate_fraction_of_diameter * fruit_min_diameter_m. Lee et al.: 0.075 m.
     gate_m: Optional[float] = None
-    # Confirmation: an instance counts once it was observed N_min times (Lee et al. Sec. 4.3: 3).
+    # Confirmation: an instance counts once it was observed N_min times (Lee et al. Sec. 4.3: 3) in one run of
+    # frames whose gaps are at most confirm_max_gap_frames (SORT's consecutive hits, allowing a missed detection
+    # or two; 0: the count alone, as Lee et al.). A false detection repeats at one spot only by chance, frames
+    # apart. Raise it for a detector that misses a fruit for many frames in a row; frames, not seconds, since the
+    # chance repeats are per frame at any rate.
     min_observations: int = 3
+    confirm_max_gap_frames: int = 3
     # global: one fruit database over the whole drive (Lee et al. Sec. 4.2); per_pass: a fresh database at every
     # pass (SEQ/passes.txt), the frame-to-frame tracker's behaviour after a turn (the double-counting baseline).
     scope: Literal["global", "per_pass"] = "global"

@@ -5,7 +5,11 @@ the gate d_th (k-d tree search, Eq. 6); a matched instance's position is the cum
 observations (Eq. 7), an unmatched observation opens a new instance. Two observations of one frame never go to
 the same instance (one image shows a fruit once): candidate pairs are taken nearest first, one-to-one; Lee et al.
 associate each observation on its own. At the end, instances observed fewer than N_min times are pruned
-(confirmation filter, Sec. 4.3).
+(confirmation filter, Sec. 4.3); here the N_min observations must also come in one run of frames with gaps of at
+most ``max_gap_frames`` (the n_init consecutive hits that confirm a track in SORT/DeepSORT, relaxed for a missed
+detection or two). A fruit stays in view for many consecutive frames; a false detection lands on the same spot only by
+chance, and such chance repeats are frames apart (three of them in frames 16, 30 and 589 of an out-and-back drive
+would be a confirmed fruit under the count alone).
 
 The duplicate merge (Lee et al. Sec. 6.2.1 name it as future work: 23 of their 53 double counts came from SLAM drift
 at turns, beyond d_th): among confirmed instances, a pair closer than ``radius_m`` (gate + the drift expected at a
@@ -76,6 +80,7 @@ class FruitDatabase:
         p = np.asarray(positions_world, np.float64).reshape(-1, 3)
         diam = np.full(len(p), np.nan) if diameters_m is None else np.asarray(diameters_m, np.float64).reshape(-1)
         out = np.zeros(len(p), np.int64)
+        same = same_fruit_in_frame(p, diam, self.gate_m)
         lo = self._active_from
         taken: dict[int, int] = {}
         if len(p) and len(self._pos) > lo:
@@ -89,11 +94,13 @@ class FruitDatabase:
             used_inst: set[int] = set()
             for j in np.lexsort((inst, obs_i, d)):  # nearest first, ties by (observation, instance)
                 o, m = int(obs_i[j]), int(inst[j])
-                if o in taken or m in used_inst:
+                if o in same or o in taken or m in used_inst:
                     continue
                 taken[o] = m
                 used_inst.add(m)
         for o in range(len(p)):
+            if o in same:
+                continue
             m = taken.get(o)
             if m is None:
                 m = len(self._pos)
@@ -109,6 +116,8 @@ class FruitDatabase:
                 self._frames[m].append(frame)
                 self._diam[m].append(float(diam[o]))
             out[o] = m + 1
+        for o, keep in same.items():
+            out[o] = out[keep]
         return out
 
     def instances(self) -> Instances:
@@ -119,6 +128,33 @@ class FruitDatabase:
                          np.array(self._n, np.int64), np.array([f[0] for f in self._frames], np.int64),
                          np.array([f[-1] for f in self._frames], np.int64), diam, np.array(self._scope, np.int64),
                          [np.unique(np.array(f, np.int64)) for f in self._frames])
+
+
+def same_fruit_in_frame(positions: np.ndarray, diameters_m: np.ndarray, gate_m: float) -> dict[int, int]:
+    """``{observation: observation it duplicates}`` for the observations of one frame lying within ``gate_m`` of
+    a larger one (larger size estimate first, then lower index): the gate is below the smallest fruit's
+    diameter, so two centres that close are one fruit detected twice (two boxes, or a false detection on its
+    leaves), not two fruits. Left in, the duplicate opens a second instance beside the fruit, the two then share
+    the fruit's later observations, and the merge refuses them for having been seen together."""
+    n = len(positions)
+    if n < 2:
+        return {}
+    from scipy.spatial import cKDTree
+
+    size = np.where(np.isfinite(diameters_m), diameters_m, -1.0)
+    order = np.lexsort((np.arange(n), -size))
+    rank = np.empty(n, np.int64)
+    rank[order] = np.arange(n)
+    dup: dict[int, int] = {}
+    for a, b in sorted(cKDTree(positions).query_pairs(gate_m)):
+        keep, drop = (a, b) if rank[a] < rank[b] else (b, a)
+        dup.setdefault(drop, keep)
+    for o in list(dup):  # point every duplicate at a kept observation
+        k = dup[o]
+        while k in dup:
+            k = dup[k]
+        dup[o] = k
+    return dup
 
 
 def merge_duplicates(inst: Instances, candidates: np.ndarray, radius_m: float,
@@ -200,14 +236,34 @@ class CountResult:
         return out
 
 
+def confirmed_runs(frames: list, min_observations: int, max_gap_frames: int) -> np.ndarray:
+    """(M,) bool: instance ``k`` has ``min_observations`` observations whose consecutive frames are at most
+    ``max_gap_frames`` apart (``frames[k]`` sorted, unique). ``max_gap_frames = 0``: the count alone (Lee et al.)."""
+    n = int(min_observations)
+    out = np.zeros(len(frames), bool)
+    for k, f in enumerate(frames):
+        f = np.asarray(f, np.int64)
+        if len(f) < n:
+            continue
+        if max_gap_frames <= 0 or n <= 1:
+            out[k] = True
+            continue
+        # a run of n observations = n-1 consecutive gaps all within max_gap_frames
+        ok = (np.diff(f) <= max_gap_frames).astype(np.int64)
+        win = np.convolve(ok, np.ones(n - 1, np.int64), mode="valid")
+        out[k] = bool((win == n - 1).any())
+    return out
+
+
 def finish(inst: Instances, min_observations: int, merge_radius_m: float | None,
-           max_shared_fraction: float = 0.0) -> CountResult:
-    """Confirmation (N_min, Lee et al. Sec. 4.3), then the duplicate merge among confirmed instances.
+           max_shared_fraction: float = 0.0, max_gap_frames: int = 0) -> CountResult:
+    """Confirmation (N_min in one run of frames, Lee et al. Sec. 4.3 and :func:`confirmed_runs`), then the
+    duplicate merge among confirmed instances.
 
     Confirmation comes first: a false detection seen once or twice could otherwise be joined to its neighbours
     by the wide merge radius and reach N_min.
     """
-    confirmed = inst.n_observations >= int(min_observations)
+    confirmed = confirmed_runs(inst.frames, min_observations, max_gap_frames)
     lut = merge_duplicates(inst, confirmed, merge_radius_m, max_shared_fraction) if merge_radius_m else {}
     groups: dict[int, list[int]] = {}
     for k in np.flatnonzero(confirmed):

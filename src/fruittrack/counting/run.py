@@ -71,6 +71,8 @@ def check_config(cfg: Config) -> None:
         raise ConfigError("counting.gate_m (or fruit_min_diameter_m x gate_fraction_of_diameter) must be positive")
     if c.min_observations < 1:
         raise ConfigError(f"counting.min_observations: expected >= 1, got {c.min_observations}")
+    if c.confirm_max_gap_frames < 0:
+        raise ConfigError(f"counting.confirm_max_gap_frames: expected >= 0, got {c.confirm_max_gap_frames}")
     if not 0 < c.center_area_fraction <= 1:
         raise ConfigError(f"counting.center_area_fraction: expected a fraction in (0, 1], got "
                           f"{c.center_area_fraction}")
@@ -152,6 +154,7 @@ def _write_results(stage: Path, res: CountResult, cfg: Config, map_points: np.nd
     summary = {"count": res.count, "frames": frames, "instances": int(len(inst)),
                "confirmed_before_merge": int(res.confirmed.sum()), "merged": len(res.lut),
                "gate_m": round(c.resolved_gate_m(), 6), "min_observations": c.min_observations,
+               "confirm_max_gap_frames": c.confirm_max_gap_frames,
                "merge_radius_m": merge_radius_m(cfg), "scope": c.scope,
                "cells": int(grid.counts.size), "cell_size_m": c.cell_size_m,
                "max_density_per_m2": float(grid.density_per_m2.max()) if grid.counts.size else 0.0,
@@ -185,7 +188,8 @@ def _run_rgbd(seq_dir: Path, out: Path, cfg: Config, overwrite: bool, progress: 
     t0 = time.perf_counter()
     with atomic_output_dir(out, overwrite) as stage:
         run = run_session(seq, stage / "masks", cfg, tracker, np.eye(4), progress=progress)
-        res = finish(tracker.db.instances(), c.min_observations, merge_radius_m(cfg), c.merge_max_shared_fraction)
+        res = finish(tracker.db.instances(), c.min_observations, merge_radius_m(cfg), c.merge_max_shared_fraction,
+                     c.confirm_max_gap_frames)
         _relabel_outputs(run, res.final_id_of(), seq, stage / "masks")
         (stage / "poses.txt").write_text(format_kitti_poses(run.poses))
         points = run.voxel_map.extract()[0]
@@ -313,7 +317,8 @@ def _run_lidar(inp: LidarInputs, out: Path, cfg: Config, overwrite: bool, progre
         if skipped:
             log.warning("%s: %d of %d images lie outside the pose stream by more than %.2f s; skipped",
                         inp.image_times_path, skipped, len(stems), c.max_time_gap_s)
-        res = finish(tracker.db.instances(), c.min_observations, merge_radius_m(cfg), c.merge_max_shared_fraction)
+        res = finish(tracker.db.instances(), c.min_observations, merge_radius_m(cfg), c.merge_max_shared_fraction,
+                     c.confirm_max_gap_frames)
         extra = {"input": "lidar", "images": len(stems), "images_without_pose": skipped, "boxes": n_boxes,
                  "boxes_localised_center": hows[HOW_CENTER], "boxes_localised_whole_box": hows[HOW_BOX],
                  "boxes_unlocalised": hows[HOW_NONE], "boxes_outside_depth_gate": hows[HOW_GATED],

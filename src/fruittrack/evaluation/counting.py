@@ -149,7 +149,8 @@ class FieldCountResult:
     fruit still left is a double count when a countable GT fruit lies within the radius (its match is another
     counted fruit), split by cause as Lee et al.: within d_th of that other counted fruit (association failed
     although within the gate) or beyond it (drift); otherwise it is a false positive. ``misses`` are countable
-    GT fruits without a match. count error = (counted - GT) / GT, signed; accuracy = 1 - |error|.
+    GT fruits without a match. count error = (counted - ignored - GT) / GT, signed; accuracy = 1 - |error|; the
+    ignored fruits stay out of the density grid too.
     """
 
     gt_count: int
@@ -171,7 +172,7 @@ class FieldCountResult:
 
     @property
     def count_error(self) -> Optional[float]:
-        return (self.pred_count - self.gt_count) / self.gt_count if self.gt_count else None
+        return (self.pred_count - self.ignored - self.gt_count) / self.gt_count if self.gt_count else None
 
     @property
     def accuracy(self) -> Optional[float]:
@@ -196,12 +197,13 @@ class FieldCountResult:
             return "-" if v is None else f.format(v)
 
         rows = [("GT fruits (countable)", self.gt_count), ("counted", self.pred_count),
-                ("count error", pct(self.count_error)),
+                ("  of them on GT fruits seen too briefly (ignored)", self.ignored),
+                ("count error (without the ignored)", pct(self.count_error)),
                 ("accuracy", "-" if self.accuracy is None else f"{100 * self.accuracy:.2f} %"),
                 ("matched", self.matched), ("misses", self.misses), ("false positives", self.false_positives),
                 ("double counts", self.double_counts),
                 (f"  within d_th ({self.gate_m:.3f} m)", self.double_within_gate),
-                ("  beyond d_th", self.double_beyond_gate), ("ignored (GT seen too briefly)", self.ignored),
+                ("  beyond d_th", self.double_beyond_gate),
                 (f"density MAE, cells with GT fruits ({self.cell_size_m:g} m cells)",
                  num(self.density_mae_per_m2, "{:.3f} fruits/m^2")),
                 ("density MAE, all cells", num(self.density_mae_all_cells_per_m2, "{:.3f} fruits/m^2")),
@@ -236,12 +238,12 @@ def evaluate_field_count(gt_positions: np.ndarray, pred_positions: np.ndarray, g
     pairs = _hungarian(D, match_radius_m)
     pred_of_gt = {g: p for p, g in pairs}
     left = sorted(set(range(len(pred))) - {p for p, _ in pairs})
-    ignored = 0
+    gone: set[int] = set()
     if left and len(ign):
         sub = _hungarian(pairwise_distances(pred[left], ign), match_radius_m)
         gone = {left[p] for p, _ in sub}
-        ignored = len(gone)
         left = [p for p in left if p not in gone]
+    ignored = len(gone)
     dup_in = dup_out = fp = 0
     for p in left:
         near = np.flatnonzero(D[p] <= match_radius_m) if len(gt) else np.zeros(0, np.int64)
@@ -255,9 +257,10 @@ def evaluate_field_count(gt_positions: np.ndarray, pred_positions: np.ndarray, g
         else:
             dup_out += 1
     # Density: both grids on the cells covering either set (anchored at the world origin).
-    both = np.concatenate([gt, pred])
+    scored = pred[sorted(set(range(len(pred))) - gone)].reshape(-1, 3)
+    both = np.concatenate([gt, scored])
     g_grid = density_grid(gt, cell_size_m, up_axis, both)
-    p_grid = density_grid(pred, cell_size_m, up_axis, both)
+    p_grid = density_grid(scored, cell_size_m, up_axis, both)
     cells = []
     if g_grid.counts.size:
         for (i, j, *_, ng), (*_, npred) in zip(g_grid.cells(), p_grid.cells()):
