@@ -1,5 +1,5 @@
-"""The labelled voxel map (seed 000 Sec. III-C): every voxel keeps the majority instance label of the points it
-received, their mean position and mean colour.
+"""The labelled voxel map (Lobefaro et al. 2025, Sec. III-C): every voxel keeps the majority instance label of the
+points it received, their mean position and mean colour.
 
 Points are buffered per frame and folded into per-voxel sums whenever the buffer outgrows the folded map, so the
 cost per frame stays constant (amortised) however long the row is. Ids are int64 throughout (the reference wraps
@@ -10,14 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-_OFFSET = 1 << 20  # voxel indices in [-2^20, 2^20): +-10 km at 1 cm
-_BITS = 21
-
-
-def voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
-    """Pack the integer voxel coordinates of points (N,3) into one int64 key each."""
-    idx = np.floor(points / voxel_size_m).astype(np.int64) + _OFFSET
-    return (idx[:, 0] << (2 * _BITS)) | (idx[:, 1] << _BITS) | idx[:, 2]
+from .geometry import voxel_keys  # floor(p / voxel): the map's outputs were made with the division
 
 
 class VoxelLabelMap:

@@ -15,10 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..geometry import box_iou
 
 log = logging.getLogger(__name__)
-
-_EPS = np.finfo("float").eps
 
 
 @dataclass(frozen=True)
@@ -60,22 +59,13 @@ class FrameInstances:
 
 
 def box_iou_xywh(b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
-    """IoU matrix of (N,4) and (M,4) ``x, y, w, h`` boxes, with TrackEval's guards for empty boxes."""
+    """IoU matrix of (N,4) and (M,4) ``x, y, w, h`` boxes as TrackEval's ``_calculate_box_ious``: corners
+    ``x + w``, no +1 in the IoU (the boxes of :class:`FrameInstances` hold it in ``w, h``), TrackEval's guards for
+    empty boxes (:func:`fruittrack.geometry.box_iou`)."""
     b1 = np.asarray(b1, dtype=np.float64).reshape(-1, 4)
     b2 = np.asarray(b2, dtype=np.float64).reshape(-1, 4)
-    x0a, y0a, x1a, y1a = b1[:, 0], b1[:, 1], b1[:, 0] + b1[:, 2], b1[:, 1] + b1[:, 3]
-    x0b, y0b, x1b, y1b = b2[:, 0], b2[:, 1], b2[:, 0] + b2[:, 2], b2[:, 1] + b2[:, 3]
-    iw = np.maximum(np.minimum(x1a[:, None], x1b[None, :]) - np.maximum(x0a[:, None], x0b[None, :]), 0)
-    ih = np.maximum(np.minimum(y1a[:, None], y1b[None, :]) - np.maximum(y0a[:, None], y0b[None, :]), 0)
-    inter = iw * ih
-    area1 = (x1a - x0a) * (y1a - y0a)
-    area2 = (x1b - x0b) * (y1b - y0b)
-    union = area1[:, None] + area2[None, :] - inter
-    inter[area1 <= 0 + _EPS, :] = 0
-    inter[:, area2 <= 0 + _EPS] = 0
-    inter[union <= 0 + _EPS] = 0
-    union[union <= 0 + _EPS] = 1
-    return inter / union
+    corners = lambda b: np.stack([b[:, 0], b[:, 1], b[:, 0] + b[:, 2], b[:, 1] + b[:, 3]], axis=1)  # noqa: E731
+    return box_iou(corners(b1), corners(b2), empty="trackeval")
 
 
 def _instances(ids: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

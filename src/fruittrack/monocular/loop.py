@@ -273,7 +273,7 @@ class WindowedSfM:
             in_frame = set(taken.values())
             lost = [(b0, lid) for b0, lid in prev_a.items() if lid not in in_frame]
             if lost and uncovered:
-                from ..tracking import box_iou
+                from ..geometry import box_iou
 
                 iou = box_iou(prev_b[[b0 for b0, _ in lost]], B[uncovered])
                 order = np.lexsort((np.arange(iou.size), -iou.ravel()))

@@ -138,14 +138,10 @@ def letterbox_image(rgb: np.ndarray, lb: Letterbox) -> np.ndarray:
 
 
 def box_iou_one_to_many(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """IoU of one ``xyxy`` box with many, areas ``(x2-x1)*(y2-y1)`` as torchvision computes them."""
-    iw = np.clip(np.minimum(box[2], boxes[:, 2]) - np.maximum(box[0], boxes[:, 0]), 0, None)
-    ih = np.clip(np.minimum(box[3], boxes[:, 3]) - np.maximum(box[1], boxes[:, 1]), 0, None)
-    inter = iw * ih
-    area = (box[2] - box[0]) * (box[3] - box[1])
-    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return inter / (area + areas - inter)
+    """IoU of one ``xyxy`` box with many as torchvision computes it (no +1 pixel; a zero union gives NaN)."""
+    from ..geometry import box_iou
+
+    return box_iou(box[None], boxes, empty="nan")[0]
 
 
 def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:

@@ -32,12 +32,14 @@ from typing import Callable, Optional
 import numpy as np
 
 from ..errors import ConfigError, OutputError
+from ..geometry import voxel_keys
 
 log = logging.getLogger(__name__)
 
 __all__ = ["simulate", "REGIMES", "SCENES"]
 
-# Mean fruit displacement between sessions (seed 000 Table V: 2.95, 4.44, 4.88 cm on row 3; 17.64 cm on row 4).
+# Mean fruit displacement between sessions (Lobefaro et al. 2025, Table V: 2.95, 4.44, 4.88 cm on row 3; 17.64 cm
+# on row 4).
 REGIMES = {"easy": 0.03, "hard": 0.17}
 DEPTH_SCALE = 1000.0
 # Named scenes of ``simulate(scene=...)`` (see simulation/variants.py; kept here so that the CLI imports no numpy).
@@ -364,8 +366,6 @@ class _SessionWriter:
 class _VoxelAccumulator:
     """First point per voxel, fruit points winning over background ones; deterministic order (by voxel key)."""
 
-    OFF = 1 << 20
-
     def __init__(self, voxel: float):
         self.voxel = float(voxel)
         self.keys = np.zeros(0, np.int64)
@@ -388,8 +388,7 @@ class _VoxelAccumulator:
         labels = np.concatenate([self.labels] + [lab for _, lab, _ in self.pending])
         colors = np.concatenate([self.colors] + [c for _, _, c in self.pending])
         self.pending, self.n_pending = [], 0
-        q = np.floor(pts / self.voxel).astype(np.int64) + self.OFF
-        keys = (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+        keys = voxel_keys(pts, self.voxel)  # floor(p / voxel), as the labelled map
         order = np.lexsort((np.arange(len(keys)), labels == 0, keys))
         keys_sorted = keys[order]
         first = np.ones(len(order), bool)
