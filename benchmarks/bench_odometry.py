@@ -29,12 +29,11 @@ def _drift(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
 
 
 def run(frames, gt, cfg, repeat: int, workers: int, camera=None) -> dict:
-    from fruittrack.odometry import make_odometry
+    from fruittrack.odometry import Tuning, make_odometry
 
     best = None
     for _ in range(repeat):
-        odo = make_odometry(cfg, camera=camera)
-        odo.workers = workers
+        odo = make_odometry(cfg, camera=camera, tuning=Tuning(workers=workers))
         wall, cpu, est = [], [], []
         for pts in frames:
             w0, c0 = time.perf_counter(), time.process_time()

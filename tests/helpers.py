@@ -75,3 +75,68 @@ def ate_in_reference_frame(ref_dir, cur_dir, out) -> float:
     gt = T @ Sequence(cur_dir).gt_poses
     est = read_map_output(out).poses
     return float(np.sqrt((np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1) ** 2).mean()))
+
+
+# ------------------------------------------------------------------------------------------ odometry
+
+# The odometry of the unit tests: the authors' code's settings at a 1 m depth range (voxel 1 cm, ICP source 1.5 cm),
+# no depth-noise weights, plain Gauss-Newton; test_odometry's expectations were measured with these.
+ODOMETRY_1M = dict(voxel_size_m=0.01, frame_voxel_size_m=0.015, max_points_per_voxel=5, local_map_radius_m=3.0,
+                   initial_threshold_m=0.05, min_motion_m=0.001, max_range_m=1.0, residual="point_to_plane",
+                   max_iterations=500, convergence_eps=1e-4, min_eigen_ratio=0.0, depth_noise_base_m=0.0,
+                   depth_noise_quadratic_per_m=0.0, min_points=50, min_fitness=0.1, max_correction_m=0.25,
+                   max_correction_deg=15.0)
+
+
+def make_test_odometry(seed: int = 0, T_world_from_base_init=None, view=None, **overrides):
+    """An :class:`~fruittrack.odometry.Odometry` with :data:`ODOMETRY_1M`, any setting (of the settings objects or of
+    ``Tuning``) overridden by name."""
+    from dataclasses import fields
+
+    from fruittrack.odometry import FrameChecks, IcpSettings, MapSettings, Odometry, ThresholdSettings, Tuning
+
+    values = {**ODOMETRY_1M, **overrides}
+
+    def take(cls):
+        return cls(**{f.name: values.pop(f.name) for f in fields(cls) if f.name in values})
+
+    parts = [take(cls) for cls in (MapSettings, ThresholdSettings, IcpSettings, FrameChecks, Tuning)]
+    if values:
+        raise TypeError(f"make_test_odometry: unknown settings {sorted(values)}")
+    return Odometry(*parts, seed=seed, T_world_from_base_init=T_world_from_base_init, view=view)
+
+
+def _live_map_points(search) -> np.ndarray:
+    """Every map point a query of a :class:`~fruittrack.odometry.correspondences.MapSearch` can return now."""
+    pts = []
+    for tr in search.trees:
+        x = tr.pts[: tr.n]
+        if tr.serials is None:  # static points within the radius of the current position
+            keep = np.einsum("ij,ij->i", x - search.center, x - search.center) < search.radius_m ** 2
+        else:  # session points of voxels still in the local map
+            keep = search.local_map.alive[tr.serials[: tr.n]]
+        pts.append(x[keep])
+    return np.vstack(pts)
+
+
+def check_neighbours_by_brute_force(monkeypatch) -> None:
+    """Make every ICP iteration compare its cached correspondences with a brute-force nearest-neighbour search of the
+    live map: equal with ``nn_tolerance_m = 0``, at most the tolerance farther otherwise (AssertionError if not)."""
+    from scipy.spatial import cKDTree
+
+    from fruittrack.odometry.correspondences import NearestNeighbours
+
+    update = NearestNeighbours.update
+
+    def checked(self, P):
+        Q, normals = update(self, P)
+        r = P - Q
+        best = np.sqrt(np.einsum("ij,ij->i", r, r))
+        d, _ = cKDTree(_live_map_points(self.search)).query(P + self.c, k=1)
+        inside = (d < self.tau) | (best < self.tau)
+        if (best[inside] < d[inside] - 1e-9).any() or (best[inside] > d[inside] + self.tolerance_m + 1e-9).any():
+            raise AssertionError("cached nearest neighbours differ from a brute-force search by more than "
+                                 f"nn_tolerance_m = {self.tolerance_m} m")
+        return Q, normals
+
+    monkeypatch.setattr(NearestNeighbours, "update", checked)

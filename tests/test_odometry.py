@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import NO_MOT
+from helpers import NO_MOT, check_neighbours_by_brute_force, make_test_odometry
 
 from fruittrack.config import Config
 from fruittrack.geometry import depth_to_points, in_view, invert, make_T, stride_offset, transform
@@ -155,11 +155,11 @@ def test_random_voxel_sample_is_unbiased_and_seeded():
     pts = np.hstack([pts, np.full((len(pts), 1), 0.5)])
     offsets = {}
     for mode in ("random", "first"):
-        odo = Odometry(voxel_size_m=0.04, frame_voxel_size_m=0.02, voxel_sample=mode, seed=3)
+        odo = make_test_odometry(voxel_size_m=0.04, frame_voxel_size_m=0.02, voxel_sample=mode, seed=3)
         idx = odo.register_frame(pts).source_idx
         assert len(idx) == 100  # one per 2 cm voxel
         offsets[mode] = (pts[idx, :2] % 0.02 - 0.01).mean(axis=0)
-        again = Odometry(voxel_size_m=0.04, frame_voxel_size_m=0.02, voxel_sample=mode, seed=3)
+        again = make_test_odometry(voxel_size_m=0.04, frame_voxel_size_m=0.02, voxel_sample=mode, seed=3)
         assert np.array_equal(again.register_frame(pts).source_idx, idx)
     np.testing.assert_allclose(offsets["first"], [-0.0075, -0.0075])
     assert np.abs(offsets["random"]).max() < 0.0015
@@ -183,14 +183,14 @@ def test_static_points_never_block_session_points():
     frame's points; here they are a separate store and the session map is the same with or without them."""
     rng = np.random.default_rng(0)
     frame = np.c_[rng.uniform(-0.3, 0.3, 2000), rng.uniform(-0.2, 0.2, 2000), np.full(2000, 0.7)]
-    plain = Odometry(min_points=10)
+    plain = make_test_odometry(min_points=10)
     plain.register_frame(frame)
-    with_static = Odometry(min_points=10)
+    with_static = make_test_odometry(min_points=10)
     assert with_static.add_static_points(frame) > 0
     res = with_static.register_frame(frame)
     assert res.ok and res.iterations > 0  # registered against the static points
     np.testing.assert_array_equal(with_static.map_points(), plain.map_points())
-    odo = Odometry(min_points=10)  # static points beyond local_map_radius_m take no part
+    odo = make_test_odometry(min_points=10)  # static points beyond local_map_radius_m take no part
     odo.add_static_points(frame + [10.0, 0.0, 0.0])
     res = odo.register_frame(frame)
     assert res.ok and res.iterations == 0 and res.message.startswith("empty map")
@@ -201,8 +201,8 @@ def test_cached_nearest_neighbours_are_exact(synthetic_frames, monkeypatch, tole
     """Every ICP iteration's correspondences equal a brute-force nearest-neighbour search of the live map (with
     ``nn_tolerance_m=0``), or are at most the tolerance (default 0.2 voxel) farther than the nearest."""
     _, frames = synthetic_frames
-    monkeypatch.setattr(Odometry, "_check_nn", True)
-    odo = Odometry(nn_tolerance_m=tolerance)
+    check_neighbours_by_brute_force(monkeypatch)
+    odo = make_test_odometry(nn_tolerance_m=tolerance)
     results = _run(odo, frames[:25])
     assert all(r.ok for r in results)
     assert odo.stats["iterations"] > 50
@@ -214,18 +214,20 @@ def test_make_odometry_reads_the_config():
     cfg.odometry.residual = "point_to_point"
     odo = make_odometry(cfg, make_T(None, [1.0, 2.0, 3.0]))
     # map: the ICP range is the larger of the fruit gate and odometry.depth_max_m (2.0); voxels range / 100, x 1.5
-    assert odo.max_range_m == 2.0 and odo.residual == "point_to_point"
-    assert odo.voxel_size_m == pytest.approx(0.02) and odo.frame_voxel_size_m == pytest.approx(0.03)
+    assert odo.threshold.max_range_m == 2.0 and odo.icp_settings.residual == "point_to_point"
+    assert odo.map_settings.voxel_size_m == pytest.approx(0.02)
+    assert odo.map_settings.frame_voxel_size_m == pytest.approx(0.03)
     np.testing.assert_allclose(odo.predict_next_pose()[:3, 3], [1.0, 2.0, 3.0])
     assert make_feature_motion(cfg, None) is None
     # associate on a reference without far points: the fruit gate only
     two = make_odometry(cfg, gate_only=True)
-    assert two.max_range_m == 1.5 and two.voxel_size_m == pytest.approx(0.015)
+    assert two.threshold.max_range_m == 1.5 and two.map_settings.voxel_size_m == pytest.approx(0.015)
     assert icp_depth_range_m(cfg, gate_only=True) == (0.4, 1.5)
     cfg.dataset.depth_max_m = 4.0  # a wider fruit gate widens the ICP range too
     cfg.odometry.voxel_size_m, cfg.odometry.frame_voxel_size_m = 0.05, 0.06  # explicit sizes win over the rule
     odo = make_odometry(cfg)
-    assert odo.max_range_m == 4.0 and (odo.voxel_size_m, odo.frame_voxel_size_m) == (0.05, 0.06)
+    assert odo.threshold.max_range_m == 4.0
+    assert (odo.map_settings.voxel_size_m, odo.map_settings.frame_voxel_size_m) == (0.05, 0.06)
 
 
 # ------------------------------------------------------------------------------------------ synthetic accuracy
@@ -234,7 +236,7 @@ def test_make_odometry_reads_the_config():
 def test_synthetic_row_drift_below_one_percent(synthetic_frames):
     """Default (glasshouse) settings at the paper's stride 8: end-point error < 1 % of the distance travelled."""
     gt, frames = synthetic_frames
-    results = _run(Odometry(), frames)
+    results = _run(make_test_odometry(), frames)
     assert all(r.ok for r in results)
     dist, err, rot = _drift(gt, np.array([r.T_world_from_base for r in results]))
     assert dist > 1.3
@@ -245,7 +247,7 @@ def test_synthetic_row_drift_below_one_percent(synthetic_frames):
 def test_point_to_point_residual_also_tracks(synthetic_frames):
     """The paper's residual (KISS-ICP point-to-point) with the same scaled threshold: below 2 %."""
     gt, frames = synthetic_frames
-    results = _run(Odometry(residual="point_to_point"), frames)
+    results = _run(make_test_odometry(residual="point_to_point"), frames)
     assert all(r.ok for r in results)
     dist, err, _ = _drift(gt, np.array([r.T_world_from_base for r in results]))
     assert err < 0.02 * dist
@@ -253,8 +255,8 @@ def test_point_to_point_residual_also_tracks(synthetic_frames):
 
 def test_registration_is_deterministic(synthetic_frames):
     _, frames = synthetic_frames
-    a = [r.T_world_from_base for r in _run(Odometry(), frames[:30])]
-    b = [r.T_world_from_base for r in _run(Odometry(), frames[:30])]
+    a = [r.T_world_from_base for r in _run(make_test_odometry(), frames[:30])]
+    b = [r.T_world_from_base for r in _run(make_test_odometry(), frames[:30])]
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
@@ -277,7 +279,7 @@ def test_only_points_the_previous_frame_saw_are_registered(synthetic_frames):
     covers that ground) or without a camera model all are registered."""
     gt, frames = synthetic_frames
     view = OdometryView(K, 640, 480, T_BASE_FROM_CAM, 0.4, 1.0)
-    odo = Odometry(view=view)
+    odo = make_test_odometry(view=view)
     fast = frames[::4]
     results = [odo.register_frame(f) for f in fast]
     assert all(r.ok for r in results)
@@ -294,9 +296,9 @@ def test_only_points_the_previous_frame_saw_are_registered(synthetic_frames):
     assert np.mean([r.n_registered / r.n_points for r in results[1:]]) < 0.95
     dist, err, _ = _drift(gt[::4], np.array([r.T_world_from_base for r in results]))
     assert err < 0.01 * dist
-    plain = [Odometry().register_frame(f) for f in fast[:3]]
+    plain = [make_test_odometry().register_frame(f) for f in fast[:3]]
     assert all(r.n_registered == r.n_points for r in plain)
-    ref = Odometry(view=view)
+    ref = make_test_odometry(view=view)
     ref.add_static_points(np.vstack([transform(g, f) for g, f in zip(gt[::4], fast)]))
     assert all(r.n_registered == r.n_points for r in [ref.register_frame(f) for f in fast[:3]])
 
@@ -332,7 +334,7 @@ def test_failing_frame_keeps_the_guess(synthetic_frames, kind, caplog):
         bad = np.c_[rng.uniform(-0.5, 0.5, 3000), rng.uniform(0.0, 3.0, 3000), rng.uniform(-1.0, 2.0, 3000)]
     else:  # the depth camera returned almost nothing
         bad = frames[40][:20]
-    odo = Odometry()
+    odo = make_test_odometry()
     results = []
     for i, f in enumerate(frames):
         if i == 40:
@@ -357,7 +359,7 @@ def test_lost_odometry_reseeds_the_map(synthetic_frames):
     """After max_consecutive_failures failures in a row the frame is integrated at its guess, so the odometry
     recovers once the camera keeps seeing the new place (here: the scene jumps by 0.6 m)."""
     _, frames = synthetic_frames
-    odo = Odometry(max_consecutive_failures=3)
+    odo = make_test_odometry(max_consecutive_failures=3)
     for f in frames[:20]:
         assert odo.register_frame(f).ok
     jumped = [f + [0.6, 0.0, 0.0] for f in frames[20:30]]
@@ -372,7 +374,7 @@ def test_divergent_icp_is_refused():
     rng = np.random.default_rng(0)
     blobs = [rng.normal(c, 0.02, (300, 3)) for c in rng.uniform([-0.4, -0.3, 0.5], [0.4, 0.3, 0.9], (20, 3))]
     cloud = np.vstack(blobs)
-    odo = Odometry(max_correction_m=0.01, max_correction_deg=0.5)
+    odo = make_test_odometry(max_correction_m=0.01, max_correction_deg=0.5)
     odo.register_frame(cloud)
     res = odo.register_frame(cloud + [0.05, 0.0, 0.0])
     assert not res.ok and "correction" in res.message
@@ -414,7 +416,7 @@ def test_tum_fr1_xyz_relative_pose_error():
     floor is the data's: depth frames are paired with colour timestamps up to 20 ms apart (the first pair alone is
     15 mm off), and Open3D's point-to-plane ICP scores the same (4.6 mm / 0.37 deg); against ground truth
     interpolated 20 ms earlier its rotation error halves."""
-    gt, est, results = _real_run(TUM, 4, Odometry(**TUM_SETTINGS))
+    gt, est, results = _real_run(TUM, 4, make_test_odometry(**TUM_SETTINGS))
     assert all(r.ok for r in results)
     t, r, t0, r0 = _rpe(gt, est)
     assert 0.011 < t0 < 0.013 and 0.55 < r0 < 0.7  # the standing-still reference
@@ -429,14 +431,14 @@ def test_slambook_large_motion_needs_the_feature_guess():
     """Five frames 0.2-0.7 m and up to 25 degrees apart. From the constant-velocity guess the ICP lands in wrong
     minima or is refused: relative errors as large as the motion (0.23-0.73 m measured). With the ORB + PnP guess
     every frame registers, errors 2-8 cm / 0.3-1.8 degrees (measured 47, 21, 74, 23 mm; 1.1, 0.6, 1.7, 0.3 deg)."""
-    cv_gt, cv_est, _ = _real_run(SLAMBOOK, 4, Odometry(**TUM_SETTINGS))
+    cv_gt, cv_est, _ = _real_run(SLAMBOOK, 4, make_test_odometry(**TUM_SETTINGS))
     t, _, _, _ = _rpe(cv_gt, cv_est)
     assert t > 0.2
     from fruittrack.io import Sequence
 
     seq_cam = Sequence(SLAMBOOK).camera
     fm = FeatureMotion(seq_cam.K, seq_cam.T_base_from_cam, 0.3, 10.0)
-    gt, est, results = _real_run(SLAMBOOK, 4, Odometry(**TUM_SETTINGS), features=fm)
+    gt, est, results = _real_run(SLAMBOOK, 4, make_test_odometry(**TUM_SETTINGS), features=fm)
     assert all(r.ok for r in results)
     for i in range(len(gt) - 1):
         dg = invert(gt[i]) @ gt[i + 1]

@@ -72,9 +72,9 @@ class GlobalRegistrationResult:
 
 def voxelize(points: np.ndarray, voxel: float) -> np.ndarray:
     """Centroid of the points of every occupied voxel, in voxel-key order (deterministic)."""
-    from .odometry import voxel_keys
+    from .geometry import voxel_keys
 
-    keys = voxel_keys(points, voxel)
+    keys = voxel_keys(points, voxel, by_reciprocal=True)  # floor(p * (1 / v)), as it always was
     order = np.argsort(keys, kind="stable")
     ks = keys[order]
     starts = np.flatnonzero(np.concatenate(([True], ks[1:] != ks[:-1])))
@@ -124,7 +124,7 @@ def _ransac(src_pcd, tgt_pcd, corr: np.ndarray, dist: float, max_iterations: int
 def _refine(src: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray, tree: cKDTree, T: np.ndarray,
             max_dist: float, iterations: int = 30) -> tuple[np.ndarray, float, float, int]:
     """Point-to-plane Gauss-Newton ICP (numpy, deterministic). Returns T, fitness, inlier RMSE, #inliers."""
-    from .odometry import orthonormalize, so3_exp
+    from .geometry import orthonormalize, so3_exp
 
     T = T.copy()
     for _ in range(iterations):

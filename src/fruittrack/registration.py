@@ -107,7 +107,8 @@ class SubmapFit:
 def _icp_level(src: np.ndarray, tgt: np.ndarray, tgt_n: np.ndarray, tree: cKDTree, T: np.ndarray, max_dist: float,
                kernel_m: float, iterations: int, min_ratio: float) -> tuple[np.ndarray, int]:
     """Robust point-to-plane ICP (Geman-McClure weights, point-to-point where the anchor has no normal)."""
-    from .odometry import orthonormalize, so3_exp, solve_constrained
+    from .geometry import orthonormalize, so3_exp
+    from .odometry import solve_constrained
 
     T = T.copy()
     n_degenerate = 0
