@@ -1,4 +1,4 @@
-"""Stable features and global registration of two sessions (seed 000 Sec. III-D).
+"""Stable features and global registration of two sessions (Lobefaro et al. 2025, Sec. III-D).
 
 *Stable features*: the reference map's points in a band along the world up axis (plant bases, pots, pipes), which
 the paper assumes do not move between sessions; the odometry of the later session registers against them

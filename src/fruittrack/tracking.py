@@ -1,4 +1,4 @@
-"""Intra-session fruit tracking (seed 000 Sec. III-B) and the paper's 2D baselines (Table III).
+"""Intra-session fruit tracking (Lobefaro et al. 2025, Sec. III-B) and the paper's 2D baselines (Table III).
 
 Every tracker takes the detections of one frame (their 3D centroids in the world frame, boxes and masks) and
 returns one id per detection. Ids are positive integers, unique over the session. No two detections of one frame
@@ -142,9 +142,10 @@ class TrackBook:
         t = self.tracks[tid]
         n = len(t.observations)
         if n and self.update == "cma":
-            t.centroid = (t.centroid * n + centroid) / (n + 1)  # cumulative moving average (seed 002 Eq. 7)
+            t.centroid = (t.centroid * n + centroid) / (n + 1)  # cumulative moving average (Lee et al. 2025, Eq. 7)
         else:
-            t.centroid = np.array(centroid, dtype=np.float64)  # overwrite with the newest (seed 000 Fig. 3)
+            # overwrite with the newest (Lobefaro et al. 2025, Fig. 3)
+            t.centroid = np.array(centroid, dtype=np.float64)
         t.observations.append(np.array(centroid, dtype=np.float64))
         t.diameters.append(float(diameter))
         t.complete_view.append(bool(complete))
@@ -178,7 +179,7 @@ class TrackBook:
 
 
 class Centers3DTracker:
-    """Nearest neighbour of 3D centroids within a gate (seed 000 Sec. III-B, ``centers3d``)."""
+    """Nearest neighbour of 3D centroids within a gate (Lobefaro et al. 2025, Sec. III-B, ``centers3d``)."""
 
     def __init__(self, gate_m: float, update: str):
         self.gate_m = gate_m

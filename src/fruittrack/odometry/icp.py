@@ -133,10 +133,10 @@ class IcpResult:
 def icp(source: np.ndarray, guess: np.ndarray, search: MapSearch, tau: float, kernel: float, model: ResidualModel,
         max_iterations: int, convergence_eps: float, nn_tolerance_m: float,
         w_noise: np.ndarray | None = None) -> IcpResult:
-    """Register ``source (n,3)`` (base frame) to the map of ``search`` from ``guess`` (``T_world_from_base``): Gauss-Newton until
-    ``|dx| < convergence_eps`` or ``max_iterations``. Points are taken relative to the guess position (the
-    linearisation centre), which keeps the rotation's lever arms small; the rotation is re-orthonormalised every 10
-    iterations."""
+    """Register ``source (n,3)`` (base frame) to the map of ``search`` from ``guess`` (``T_world_from_base``):
+    Gauss-Newton until ``|dx| < convergence_eps`` or ``max_iterations``. Points are taken relative to the guess
+    position (the linearisation centre), which keeps the rotation's lever arms small; the rotation is
+    re-orthonormalised every 10 iterations."""
     c = guess[:3, 3].copy()
     R, t = guess[:3, :3].copy(), guess[:3, 3] - c
     P = source @ np.ascontiguousarray(R.T) + t  # source in world, relative to c
