@@ -157,7 +157,7 @@ class OdometryConfig:
     mode: Literal["icp", "given"] = "icp"
     # point_to_point: the paper's / KISS-ICP's residual. point_to_plane (default): the same ICP with the residual
     # along the map point's normal (map points without a planar neighbourhood keep point-to-point); on the simulated
-    # glasshouse row at stride 8 it cuts the drift from ~6 % to ~0.3-0.5 % of the distance (see odometry.py).
+    # glasshouse row at stride 8 it cuts the drift from ~6 % to ~0.3-0.5 % of the distance (see the odometry package).
     residual: Literal["point_to_plane", "point_to_point"] = "point_to_plane"
     # Depth range of the points the ICP of `map` uses: (dataset.depth_min_m, max(dataset.depth_max_m, this)). The
     # fruit gate (dataset.depth_max_m) keeps the current row's fruits; registration wants more: a heading error
