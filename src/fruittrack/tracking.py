@@ -1,4 +1,4 @@
-"""Intra-session fruit tracking (seed 000 Sec. III-B) and the paper's 2D baselines (Table III).
+"""Intra-session fruit tracking (Lobefaro et al. 2025, Sec. III-B) and the paper's 2D baselines (Table III).
 
 Every tracker takes the detections of one frame (their 3D centroids in the world frame, boxes and masks) and
 returns one id per detection. Ids are positive integers, unique over the session. No two detections of one frame
@@ -11,6 +11,8 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .geometry import box_iou
 
 log = logging.getLogger(__name__)
 
@@ -140,9 +142,10 @@ class TrackBook:
         t = self.tracks[tid]
         n = len(t.observations)
         if n and self.update == "cma":
-            t.centroid = (t.centroid * n + centroid) / (n + 1)  # cumulative moving average (seed 002 Eq. 7)
+            t.centroid = (t.centroid * n + centroid) / (n + 1)  # cumulative moving average (Lee et al. 2025, Eq. 7)
         else:
-            t.centroid = np.array(centroid, dtype=np.float64)  # overwrite with the newest (seed 000 Fig. 3)
+            # overwrite with the newest (Lobefaro et al. 2025, Fig. 3)
+            t.centroid = np.array(centroid, dtype=np.float64)
         t.observations.append(np.array(centroid, dtype=np.float64))
         t.diameters.append(float(diameter))
         t.complete_view.append(bool(complete))
@@ -176,7 +179,7 @@ class TrackBook:
 
 
 class Centers3DTracker:
-    """Nearest neighbour of 3D centroids within a gate (seed 000 Sec. III-B, ``centers3d``)."""
+    """Nearest neighbour of 3D centroids within a gate (Lobefaro et al. 2025, Sec. III-B, ``centers3d``)."""
 
     def __init__(self, gate_m: float, update: str):
         self.gate_m = gate_m
@@ -190,20 +193,6 @@ class Centers3DTracker:
 
 def box_centers(boxes: np.ndarray) -> np.ndarray:
     return np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], axis=1)
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU (len(a), len(b)) of boxes xyxy."""
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    x1 = np.maximum(a[:, None, 0], b[None, :, 0])
-    y1 = np.maximum(a[:, None, 1], b[None, :, 1])
-    x2 = np.minimum(a[:, None, 2], b[None, :, 2])
-    y2 = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
 
 
 class PreviousFrameTracker:
