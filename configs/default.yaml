@@ -210,6 +210,7 @@ counting:
   gate_fraction_of_diameter: 0.9
   gate_m: null
   min_observations: 3
+  confirm_max_gap_frames: 3
   scope: global
   merge_duplicates: true
   max_drift_m: 0.1
