@@ -214,7 +214,9 @@ counting:
   scope: global
   merge_duplicates: true
   max_drift_m: 0.1
-  merge_max_shared_fraction: 0.0
+  align_passes: true
+  pass_min_travel_m: 0.5
+  merge_max_shared_fraction: 0.1
   center_area_fraction: 0.1
   map_spacing_m: null
   depth_band_fraction_of_diameter: 0.5

@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from fruittrack.counting.database import FruitDatabase, finish, merge_duplicates
+from fruittrack.counting.database import (FruitDatabase, confirmed_runs, finish, merge_duplicates, pass_offsets,
+                                          passes_from_positions)
 from fruittrack.counting.density import (colormap, density_grid, grid_to_csv, grid_to_geojson, heatmap_layout,
                                          local_to_lonlat, read_density_csv, render_heatmap)
 from fruittrack.counting.frustum import (HOW_BOX, HOW_CENTER, HOW_GATED, HOW_NONE, HOW_SMALL, central_box,
@@ -156,6 +157,64 @@ def test_merge_joins_drift_duplicates_but_not_neighbours_seen_together():
     assert res.count == 5
     np.testing.assert_allclose(res.positions[0], [0.045, 0, 0], atol=1e-9)  # observation-weighted mean
     assert res.n_observations[0] == 20
+
+
+def test_confirmation_needs_a_run_of_frames():
+    frames = [np.array([16, 30, 589]),  # chance repeats of a false detection: never two within 3 frames
+              np.array([10, 12, 15]),  # a fruit with two missed detections between its views
+              np.array([1, 2, 9, 10]),  # two runs of two
+              np.array([5, 6])]
+    assert confirmed_runs(frames, 3, 3).tolist() == [False, True, False, False]
+    assert confirmed_runs(frames, 3, 0).tolist() == [True, True, True, False]  # the count alone (Lee et al.)
+    assert confirmed_runs(frames, 2, 1).tolist() == [False, False, True, True]
+
+
+def test_passes_found_where_the_drive_turns_back():
+    rng = np.random.default_rng(0)
+    x = np.concatenate([np.linspace(0, 6, 300), np.linspace(6, 0, 300), np.linspace(0, 6, 300)])
+    pos = np.stack([x, 0.6 + 0.03 * rng.standard_normal(900), np.repeat([0.5, 0.9, 1.3], 300)], 1)
+    passes = passes_from_positions(pos, 0.5)
+    assert passes[:300].tolist() == [0] * 300 and set(passes[301:599].tolist()) == {1}
+    assert passes[-298:].tolist() == [2] * 298 and np.all(np.diff(passes) >= 0)
+    # a robot that only sways (0.3 m back and forth) is one pass; no pose: carried from the last one
+    sway = np.stack([0.15 * np.sin(np.linspace(0, 20, 400)), np.zeros(400), np.zeros(400)], 1)
+    sway[50:60] = np.nan
+    assert passes_from_positions(sway, 0.5).tolist() == [0] * 400
+
+
+def _two_pass_instances(offset, n=40, seed=1, new_in_pass_1=5):
+    """Fruits along a 4 m row, at least 8 cm apart, seen in pass 0 (frames 0-99) and again, shifted by
+    ``offset`` plus 5 mm noise, in pass 1 (frames 100-199); pass 1 also sees a few fruits grown since."""
+    rng = np.random.default_rng(seed)
+    fruits = []
+    while len(fruits) < n + new_in_pass_1:
+        p = np.array([rng.uniform(0, 4), rng.uniform(0.5, 0.7), rng.uniform(0.3, 1.5)])
+        if all(np.linalg.norm(p - q) > 0.08 for q in fruits):
+            fruits.append(p)
+    tracks = []
+    for k, p in enumerate(fruits):
+        f0 = 5 + int(90 * p[0] / 4)  # pass 0 drives along x, pass 1 back
+        if k < n:
+            tracks.append((p, range(f0 - 4, f0 + 4)))
+        g0 = 105 + (95 - f0)
+        tracks.append((p + offset + rng.normal(0, 0.005, 3), range(g0 - 4, g0 + 4)))
+    return _db_with(tracks), np.repeat([0, 1], [100, 110])
+
+
+def test_pass_alignment_recovers_the_drift_and_merges_each_fruit_once():
+    off = np.array([0.08, -0.05, 0.0])
+    inst, passes = _two_pass_instances(off)
+    owner = np.array([int(f[0] >= 100) for f in inst.frames])
+    offsets, support = pass_offsets(inst.positions, np.ones(len(inst), bool), owner, 0.154, 0.054)
+    np.testing.assert_allclose(offsets[1], -off, atol=0.004)
+    assert support[1] >= 35
+    res = finish(inst, 3, 0.154, 0.1, 3, passes, 0.054)
+    assert res.count == 45  # 40 seen twice, 5 new
+    base = finish(inst, 3, 0.154, 0.1, 3)  # closest-first merge on the drifted positions
+    assert base.count > res.count
+    # without drift the alignment finds (almost) nothing to move and nothing changes
+    inst0, _ = _two_pass_instances(np.zeros(3))
+    assert finish(inst0, 3, 0.154, 0.1, 3, passes, 0.054).count == 45
 
 
 def test_merge_never_groups_two_instances_seen_in_one_frame():

@@ -553,9 +553,17 @@ class CountingConfig:
     # al. measured 0.085 m); 0 turns the merge off.
     merge_duplicates: bool = True
     max_drift_m: float = 0.10
-    # 0: two instances seen together in any frame are never merged. Above 0: they may share up to this fraction of
-    # the less observed one's frames (a false detection beside a fruit can take the fruit's instance for a frame).
-    merge_max_shared_fraction: float = 0.0
+    # Before the merge each pass is shifted onto the earlier ones by the displacement most of its fruits agree on
+    # (drift at a turn moves a whole pass). Passes come from SEQ/passes.txt, else from the poses: a new pass
+    # where the travel along the row turns back by more than pass_min_travel_m (above the robot's sway, below a
+    # row's length).
+    align_passes: bool = True
+    pass_min_travel_m: float = 0.5
+    # Two instances may share up to this fraction of the less observed one's frames and still be merged: a stray
+    # detection (a neighbour's, a false one) can open an instance beside a fruit in one frame, and that instance
+    # then takes the fruit's observations of a drifted pass. Two distinct neighbours are in view together in most
+    # of their frames. 0: never merge instances seen together.
+    merge_max_shared_fraction: float = 0.1
     # Input B (LiDAR map + boxes): keep the map points that project into the central part of each box holding
     # this fraction of its area (Lee et al. Sec. 4.1: the central 10 %). When none fall there, the whole box is
     # used; a box with no map point at all is dropped (counted in summary.json as unlocalised).

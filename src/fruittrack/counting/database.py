@@ -21,6 +21,7 @@ two halves of a drift duplicate take turns (each frame's observation goes to one
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -255,15 +256,100 @@ def confirmed_runs(frames: list, min_observations: int, max_gap_frames: int) -> 
     return out
 
 
+def passes_from_positions(positions: np.ndarray, min_travel_m: float) -> np.ndarray:
+    """(F,) pass index per frame from the camera's positions ``(F,3)``: a new pass starts where the travel along
+    the drive's main ground direction turns back by more than ``min_travel_m`` (out and back, U-turns, stacked
+    passes). For drives without a passes file."""
+    p = np.array(positions, np.float64).reshape(-1, 3)
+    out = np.zeros(len(p), np.int64)
+    good = np.isfinite(p).all(axis=1)
+    if good.sum() < 2:
+        return out
+    p[~good] = p[np.maximum.accumulate(np.where(good, np.arange(len(p)), 0))][~good]  # frames without a pose
+    if not good[0]:
+        p[: np.argmax(good)] = p[np.argmax(good)]
+    q = p[:, :2] - p[:, :2].mean(0)
+    axis = np.linalg.svd(q, full_matrices=False)[2][0]
+    s = q @ axis
+    k, ext_f, direction = 0, 0, 0  # pass, frame of the running extremum, +1/-1 once moving
+    for f in range(1, len(s)):
+        if direction == 0:
+            if abs(s[f] - s[0]) > min_travel_m:
+                direction = 1 if s[f] > s[0] else -1
+                ext_f = f
+            continue
+        if direction * (s[f] - s[ext_f]) > 0:
+            ext_f = f
+        elif direction * (s[ext_f] - s[f]) > min_travel_m:  # turned back: the pass ended at the extremum
+            k += 1
+            out[ext_f + 1:] = k
+            direction, ext_f = -direction, f
+    return out
+
+
+def pass_of_instances(inst: Instances, pass_of_frame: np.ndarray) -> np.ndarray:
+    """(M,) the pass in which each instance was observed most often."""
+    passes = np.asarray(pass_of_frame, np.int64)
+    n_pass = int(passes.max()) + 1 if len(passes) else 1
+    return np.array([np.bincount(passes[f], minlength=n_pass).argmax() if len(f) else 0 for f in inst.frames],
+                    np.int64)
+
+
+def pass_offsets(positions: np.ndarray, candidates: np.ndarray, owner: np.ndarray, radius_m: float,
+                 tolerance_m: float, min_support: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Translation per pass that brings its fruits onto those of the earlier passes: ``(offsets (P,3), support
+    (P,))``, pass 0 fixed; ``owner (M,)`` is each instance's pass.
+
+    Drift at a turn shifts a whole pass (Lee et al. Sec. 6.2.1), so the fruits seen again in pass p sit at one
+    common displacement from their first instances, while chance neighbours scatter. Pass p starts from pass
+    p-1's offset (the drift since then is one turn's, within ``radius_m``); every confirmed instance of p votes
+    with its displacements to the corrected earlier instances within ``radius_m``, and the displacement most
+    instances agree with (within ``tolerance_m``) is averaged over its inliers. With fewer than ``min_support``
+    agreeing instances the pass keeps p-1's offset.
+    """
+    from scipy.spatial import cKDTree
+
+    n_pass = int(owner.max()) + 1 if len(owner) else 1
+    offsets, support = np.zeros((n_pass, 3)), np.zeros(n_pass, np.int64)
+    corrected = np.array(positions, np.float64)
+    for p in range(1, n_pass):
+        offsets[p] = offsets[p - 1]
+        src = np.flatnonzero(candidates & (owner == p))
+        dst = np.flatnonzero(candidates & (owner < p))
+        if len(src) and len(dst):
+            q = positions[src] + offsets[p]
+            near = cKDTree(corrected[dst]).query_ball_point(q, radius_m)
+            who = np.array([i for i, js in enumerate(near) for _ in js], np.int64)
+            if len(who):
+                d = np.concatenate([corrected[dst[js]] - q[i] for i, js in enumerate(near) if js])
+                close = cKDTree(d).query_ball_point(d, tolerance_m)
+                agree = np.array([len(np.unique(who[c])) for c in close])
+                best = int(np.lexsort((np.linalg.norm(d, axis=1), -agree))[0])
+                support[p] = agree[best]
+                if agree[best] >= min_support:
+                    offsets[p] = offsets[p] + d[close[best]].mean(0)
+        corrected[owner == p] = positions[owner == p] + offsets[p]
+    return offsets, support
+
+
 def finish(inst: Instances, min_observations: int, merge_radius_m: float | None,
-           max_shared_fraction: float = 0.0, max_gap_frames: int = 0) -> CountResult:
+           max_shared_fraction: float = 0.0, max_gap_frames: int = 0, pass_of_frame: np.ndarray | None = None,
+           gate_m: float = 0.0) -> CountResult:
     """Confirmation (N_min in one run of frames, Lee et al. Sec. 4.3 and :func:`confirmed_runs`), then the
-    duplicate merge among confirmed instances.
+    duplicate merge among confirmed instances, after each pass is shifted onto the earlier ones
+    (:func:`pass_offsets`, with ``pass_of_frame`` and the association gate ``gate_m``).
 
     Confirmation comes first: a false detection seen once or twice could otherwise be joined to its neighbours
     by the wide merge radius and reach N_min.
     """
     confirmed = confirmed_runs(inst.frames, min_observations, max_gap_frames)
+    if merge_radius_m and pass_of_frame is not None and len(pass_of_frame) and gate_m > 0:
+        owner = pass_of_instances(inst, pass_of_frame)
+        offsets, support = pass_offsets(inst.positions, confirmed, owner, merge_radius_m, gate_m)
+        for p in range(1, len(offsets)):
+            log.info("pass %d: shifted by (%.3f, %.3f, %.3f) m onto the earlier passes (%d fruits agree)", p,
+                     *offsets[p], support[p])
+        inst = dataclasses.replace(inst, positions=inst.positions + offsets[owner])
     lut = merge_duplicates(inst, confirmed, merge_radius_m, max_shared_fraction) if merge_radius_m else {}
     groups: dict[int, list[int]] = {}
     for k in np.flatnonzero(confirmed):

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..config import Config, dump_yaml
 from ..errors import ConfigError, InputError
-from .database import CountResult, FruitDatabase, finish
+from .database import CountResult, FruitDatabase, finish, passes_from_positions
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +105,19 @@ def read_passes(path: Optional[Path], n: int) -> Optional[np.ndarray]:
     if len(passes) < n:
         raise InputError(path, f"expected one pass index per frame ({n}), got {len(passes)}")
     return passes[:n]
+
+
+def _passes_for_merge(cfg: Config, passes: Optional[np.ndarray], camera_positions: np.ndarray) -> Optional[np.ndarray]:
+    """Pass per frame for the pass alignment before the merge: the passes file, else found in the poses."""
+    c = cfg.counting
+    if not (c.align_passes and c.merge_duplicates):
+        return None
+    if passes is not None:
+        return passes
+    found = passes_from_positions(camera_positions, c.pass_min_travel_m)
+    log.info("%d pass(es) found in the poses (turns back by more than %.2f m)", int(found.max()) + 1,
+             c.pass_min_travel_m)
+    return found
 
 
 class _DatabaseTracker:
@@ -189,7 +202,8 @@ def _run_rgbd(seq_dir: Path, out: Path, cfg: Config, overwrite: bool, progress: 
     with atomic_output_dir(out, overwrite) as stage:
         run = run_session(seq, stage / "masks", cfg, tracker, np.eye(4), progress=progress)
         res = finish(tracker.db.instances(), c.min_observations, merge_radius_m(cfg), c.merge_max_shared_fraction,
-                     c.confirm_max_gap_frames)
+                     c.confirm_max_gap_frames, _passes_for_merge(cfg, passes, run.poses[:, :3, 3]),
+                     c.resolved_gate_m())
         _relabel_outputs(run, res.final_id_of(), seq, stage / "masks")
         (stage / "poses.txt").write_text(format_kitti_poses(run.poses))
         points = run.voxel_map.extract()[0]
@@ -318,7 +332,8 @@ def _run_lidar(inp: LidarInputs, out: Path, cfg: Config, overwrite: bool, progre
             log.warning("%s: %d of %d images lie outside the pose stream by more than %.2f s; skipped",
                         inp.image_times_path, skipped, len(stems), c.max_time_gap_s)
         res = finish(tracker.db.instances(), c.min_observations, merge_radius_m(cfg), c.merge_max_shared_fraction,
-                     c.confirm_max_gap_frames)
+                     c.confirm_max_gap_frames, _passes_for_merge(cfg, passes, np.where(ok[:, None], T_wl[:, :3, 3], np.nan)),
+                     c.resolved_gate_m())
         extra = {"input": "lidar", "images": len(stems), "images_without_pose": skipped, "boxes": n_boxes,
                  "boxes_localised_center": hows[HOW_CENTER], "boxes_localised_whole_box": hows[HOW_BOX],
                  "boxes_unlocalised": hows[HOW_NONE], "boxes_outside_depth_gate": hows[HOW_GATED],
