@@ -72,7 +72,7 @@ def main() -> None:
     from fruittrack.config import Config
     from fruittrack.io import Sequence
     from fruittrack.odometry import icp_depth_range_m, icp_voxel_sizes_m, voxel_downsample_indices
-    from fruittrack.pipeline import frame_points, icp_stride
+    from fruittrack.session import frame_points, icp_input
 
     seq = Sequence(simulated_session(f"bench_odometry_{args.frames}", args.frames)[0])
     cam = seq.camera
@@ -85,7 +85,7 @@ def main() -> None:
         cfg.odometry.residual = residual
         t0 = time.perf_counter()
         cfg.odometry.image_stride = stride  # this benchmark measures the ICP at each stride itself
-        frames = [frame_points(dm, cam, cfg, i, icp_depth_range_m(cfg)[1], icp_stride(cfg))[0]
+        frames = [frame_points(dm, cam, cfg, i, icp_depth_range_m(cfg)[1], icp_input(cfg).image_stride)[0]
                   for i, dm in enumerate(depths)]
         points_ms = 1e3 * (time.perf_counter() - t0) / len(depths)
         src = [len(voxel_downsample_indices(f, icp_voxel_sizes_m(cfg)[1])) for f in frames]

@@ -16,6 +16,16 @@ DATA = SHARED / "data"
 NO_MOT = "simulation.mot_files=false"  # simulated rows for tests that do not read the MOTChallenge files
 
 
+def observations(frame: int, cents, boxes=None):
+    """FrameObservations of detections at ``cents (K,3)`` (boxes ``(K,4)``, default zeros), 8 cm across."""
+    from fruittrack.instances import FrameObservations
+
+    cents = np.asarray(cents, float).reshape(-1, 3)
+    k = len(cents)
+    boxes = np.zeros((k, 4)) if boxes is None else np.asarray(boxes, float)
+    return FrameObservations(frame, cents, boxes, np.zeros((k, 2, 2), bool), np.full(k, 0.08), np.zeros(k, bool))
+
+
 def id_votes(seq_dir: Path, pred_dir: Path, depth_min_m: float = 0.4, depth_max_m: float = 1.0):
     """Per GT fruit inside the depth gate: Counter of the predicted id that covers most of it, frame by frame.
 

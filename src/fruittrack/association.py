@@ -1,18 +1,23 @@
-"""Inter-session association (seed 000 Sec. III-E): give the fruits of a later session their reference ids.
+"""Inter-session association (Lobefaro et al. 2025, Sec. III-E): give the fruits of a later session their reference
+ids. Each associator is a :class:`~fruittrack.tracking.Tracker`: ``step`` per frame, ``finish`` for the final ids.
 
-Two rules, selected by ``association.final_assignment``:
+Two 3D rules, selected by ``association.final_assignment``:
 
-- ``greedy``, the paper's rule per frame: a detection's centroid first searches the reference fruits within the
-  wide gate (one detection per reference fruit per frame), else the fruits new in this session within the
-  intra-session gate, else it founds a new fruit with an id above every reference id. Matched centroids are
-  overwritten. (The reference code's index bug, which hands new fruits reference ids, is not reproduced.)
-- ``hungarian`` (default): the current session is tracked on its own (Sec. III-B), and at the end of the session
-  whole tracks are assigned one-to-one to reference fruits by minimum total centroid distance within the wide gate
-  (Kuhn's Hungarian method), so no reference id can end up on two fruits; fragments of one fruit (never seen in the
-  same frame, centroids within the intra-session gate) share an id. With ``adaptive_gate`` the wide gate is
-  then narrowed to the displacements this pair of sessions actually shows (see :func:`adaptive_gate`), pairs
-  whose colour went back from ripe towards green are refused (fruits ripen one way) and, with
-  ``max_distance_ratio`` below 1, pairs with a rival about as close are left unmatched (:func:`distinct_pairs`).
+- :class:`GreedyAssociator` (``greedy``), the paper's rule per frame: a detection's centroid first searches the
+  reference fruits within the wide gate (one detection per reference fruit per frame), else the fruits new in this
+  session within the intra-session gate, else it founds a new fruit with an id above every reference id. Matched
+  centroids are overwritten. (The authors' code's index bug, which hands new fruits reference ids, is not
+  reproduced.)
+- :class:`HungarianAssociator` (``hungarian``, default): the current session is tracked on its own (Sec. III-B),
+  and at the end of the session whole tracks are assigned one-to-one to reference fruits by minimum total centroid
+  distance within the wide gate (Kuhn's Hungarian method), so no reference id can end up on two fruits; fragments
+  of one fruit (never seen in the same frame, centroids within the intra-session gate) share an id. With
+  ``adaptive_gate`` the wide gate is then narrowed to the displacements this pair of sessions actually shows (see
+  :func:`adaptive_gate`), pairs whose colour went back from ripe towards green are refused (fruits ripen one way)
+  and, with ``max_distance_ratio`` below 1, pairs with a rival about as close are left unmatched
+  (:func:`distinct_pairs`).
+
+And the paper's 2D baselines across sessions (Table IV): :class:`Inter2DAssociator`.
 """
 
 from __future__ import annotations
@@ -22,19 +27,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .tracking import (Centers3DTracker, FrameObservations, PreviousFrameTracker, TrackBook, box_centers, box_iou,
-                       greedy_one_to_one, merge_fragments, pairwise_distances)
+from .instances import FrameObservations
+from .tracking import (BoxRule, Centers3DTracker, SessionResult, Track, TrackBook, greedy_one_to_one, merge_fragments,
+                       pairwise_distances)
 
 log = logging.getLogger(__name__)
 
-
-@dataclass
-class AssociationResult:
-    lut: dict  # provisional id -> final id
-    final_ids: np.ndarray  # (M,) ids of the current session's fruits
-    status: dict  # final id -> "matched" | "new"
-    missing_ref_ids: np.ndarray  # reference ids not found in this session
-    fruit_tracks: dict  # final id -> list of Track objects
+AssociationResult = SessionResult  # the name the associators' results had before the common tracker interface
 
 
 def hungarian_gated(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
@@ -63,7 +62,7 @@ def hungarian_gated(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
 def adaptive_gate(distances: np.ndarray, gate: float, min_pairs: int, floor: float = 0.0) -> float:
     """Tukey's far-out fence on the displacements of a first assignment: Q3 + 3 IQR, never above ``gate``.
 
-    Fruits of one row move by similar amounts between two sessions (seed 000 Table V: 3-5 cm after days, ~17 cm
+    Fruits of one row move by similar amounts between two sessions (Lobefaro et al. 2025, Table V: 3-5 cm after days, ~17 cm
     on a row that was worked on); a pair far outside that spread is more likely a new fruit beside a harvested one.
     The fence suits the skewed distribution of displacement lengths better than a symmetric rule. It never drops
     below ``floor`` (the intra-session gate): two sessions are not asked to agree better than two frames of one.
@@ -88,45 +87,36 @@ def distinct_pairs(cost: np.ndarray, pairs: list[tuple[int, int]], ratio: float)
     return kept
 
 
-class InterSessionAssociator:
-    """Per-frame ``step`` like the intra-session trackers; ``finish`` gives the final ids."""
+class _ReferenceIds:
+    """The reference's fruit ids, and the ids above them that fruits new in this session take."""
+
+    def __init__(self, ref_ids: np.ndarray):
+        self.ref_ids = np.asarray(ref_ids, np.int64)
+        self.first_new_id = int(self.ref_ids.max()) + 1 if len(self.ref_ids) else 1
+
+    def _result(self, lut: dict, fruit_tracks: dict, **stats) -> SessionResult:
+        """Status of every final id (matched: a reference id) and the reference ids not found."""
+        status = {fid: ("matched" if fid < self.first_new_id else "new") for fid in fruit_tracks}
+        found = {fid for fid, s in status.items() if s == "matched"}
+        missing = np.array([i for i in self.ref_ids if int(i) not in found], dtype=np.int64)
+        return SessionResult(lut, fruit_tracks, status, missing, **stats)
+
+
+class GreedyAssociator(_ReferenceIds):
+    """The paper's per-frame rule (``final_assignment: greedy``; see the module docstring)."""
 
     def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, ref_gate_m: float, gate_m: float,
-                 update: str = "overwrite", final_assignment: str = "hungarian", merge: bool = True,
-                 adaptive: bool = False, adaptive_min_pairs: int = 10, ref_hue_deg: np.ndarray | None = None,
-                 max_hue_regress_deg: float = 30.0, max_distance_ratio: float = 1.0):
-        if final_assignment not in ("hungarian", "greedy"):
-            raise ValueError(f"unknown final assignment {final_assignment!r}")
-        self.ref_ids = np.asarray(ref_ids, np.int64)
-        self.ref_centroids = np.asarray(ref_centroids, np.float64).reshape(-1, 3)
+                 update: str = "overwrite"):
+        super().__init__(ref_ids)
         self.ref_gate_m, self.gate_m = ref_gate_m, gate_m
-        self.mode = final_assignment
-        self.merge = merge
-        self.adaptive, self.adaptive_min_pairs = adaptive, adaptive_min_pairs
-        self.gate_used_m = ref_gate_m
-        self.ref_hue_deg = None if ref_hue_deg is None else np.asarray(ref_hue_deg, np.float64)
-        self.max_hue_regress_deg = max_hue_regress_deg
-        self.max_distance_ratio = max_distance_ratio
-        self.n_ambiguous = 0  # pairs left unmatched by the ratio test
-        self.first_new_id = int(self.ref_ids.max()) + 1 if len(self.ref_ids) else 1
-        if self.mode == "hungarian":
-            self.session = Centers3DTracker(gate_m, update)
-        else:
-            self._ref_db = self.ref_centroids.copy()
-            self._ref_book = TrackBook(update)  # observations of reference fruits, keyed by reference id
-            self._new = TrackBook(update, first_id=self.first_new_id)
-
-    # ------------------------------------------------------------------ per frame
+        self._ref_db = np.asarray(ref_centroids, np.float64).reshape(-1, 3).copy()
+        self._ref_book = TrackBook(update)  # observations of reference fruits, keyed by reference id
+        self._new = TrackBook(update, first_id=self.first_new_id)
 
     def step(self, obs: FrameObservations) -> np.ndarray:
-        if self.mode == "hungarian":
-            return self.session.step(obs)
-        return self._step_greedy(obs)
-
-    def _step_greedy(self, obs: FrameObservations) -> np.ndarray:
         pairs = greedy_one_to_one(pairwise_distances(obs.centroids_world, self._ref_db), self.ref_gate_m)
         for r, c in pairs:
-            self._ref_db[c] = obs.centroids_world[r]  # the matched centre is overwritten (reference rule)
+            self._ref_db[c] = obs.centroids_world[r]  # the matched centre is overwritten (the authors' rule)
         ids = self._ref_book.record(obs, {r: int(self.ref_ids[c]) for r, c in pairs}, only=[r for r, _ in pairs])
         rest = np.array(sorted(set(range(len(obs))) - {r for r, _ in pairs}), dtype=np.int64)
         new_ids = self._new.ids()
@@ -135,15 +125,46 @@ class InterSessionAssociator:
         matched = {int(rest[r]): int(new_ids[c]) for r, c in pairs2}
         return ids + self._new.record(obs, matched, only=[int(k) for k in rest])
 
-    # ------------------------------------------------------------------ end of session
+    def finish(self) -> SessionResult:
+        tracks = {**self._ref_book.tracks, **self._new.tracks}
+        return self._result({}, {tid: [t] for tid, t in tracks.items()}, gate_used_m=self.ref_gate_m)
 
-    def finish(self) -> AssociationResult:
-        if self.mode == "greedy":
-            tracks = {**self._ref_book.tracks, **self._new.tracks}
-            status = {tid: ("matched" if tid < self.first_new_id else "new") for tid in tracks}
-            return self._result({}, {tid: [t] for tid, t in tracks.items()}, status)
 
+class HungarianAssociator(_ReferenceIds):
+    """Whole tracks of the session assigned to reference fruits at its end (``final_assignment: hungarian``; see
+    the module docstring). ``merge``: fragments of one fruit share an id; ``adaptive``: the Tukey-fence gate
+    (:func:`adaptive_gate`); ``ref_hue_deg``: refuse pairs that went back towards green by more than
+    ``max_hue_regress_deg``; ``max_distance_ratio`` below 1: the ratio test (:func:`distinct_pairs`)."""
+
+    def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, ref_gate_m: float, gate_m: float,
+                 update: str = "overwrite", merge: bool = True, adaptive: bool = False, adaptive_min_pairs: int = 10,
+                 ref_hue_deg: np.ndarray | None = None, max_hue_regress_deg: float = 30.0,
+                 max_distance_ratio: float = 1.0):
+        super().__init__(ref_ids)
+        self.ref_centroids = np.asarray(ref_centroids, np.float64).reshape(-1, 3)
+        self.ref_gate_m, self.gate_m = ref_gate_m, gate_m
+        self.merge = merge
+        self.adaptive, self.adaptive_min_pairs = adaptive, adaptive_min_pairs
+        self.gate_used_m = ref_gate_m
+        self.ref_hue_deg = None if ref_hue_deg is None else np.asarray(ref_hue_deg, np.float64)
+        self.max_hue_regress_deg = max_hue_regress_deg
+        self.max_distance_ratio = max_distance_ratio
+        self.n_ambiguous = 0  # pairs left unmatched by the ratio test
+        self.session = Centers3DTracker(gate_m, update)
+
+    def step(self, obs: FrameObservations) -> np.ndarray:
+        return self.session.step(obs)
+
+    def finish(self) -> SessionResult:
         tracks = list(self.session.book.tracks.values())
+        dist = self._distances(tracks)
+        pairs = self._pairs(dist)
+        anchors = {tracks[r].id: int(self.ref_ids[c]) for r, c in pairs}
+        lut, fruit_tracks = self._final_ids(tracks, anchors)
+        return self._result(lut, fruit_tracks, gate_used_m=self.gate_used_m, n_ambiguous=self.n_ambiguous)
+
+    def _distances(self, tracks: list[Track]) -> np.ndarray:
+        """(tracks, reference fruits) distances of robust centroids; inf where the colour went back."""
         cents = np.array([t.robust_centroid() for t in tracks]).reshape(-1, 3)
         dist = pairwise_distances(cents, self.ref_centroids)
         if self.ref_hue_deg is not None and len(self.ref_hue_deg) == len(self.ref_ids):
@@ -151,6 +172,10 @@ class InterSessionAssociator:
             hue = np.array([t.hue_deg() for t in tracks])
             regress = hue[:, None] - self.ref_hue_deg[None, :]
             dist = np.where(regress > self.max_hue_regress_deg, np.inf, dist)
+        return dist
+
+    def _pairs(self, dist: np.ndarray) -> list[tuple[int, int]]:
+        """The gated assignment, narrowed by the adaptive gate and thinned by the ratio test."""
         pairs = hungarian_gated(dist, self.ref_gate_m)
         if self.adaptive and pairs:
             self.gate_used_m = adaptive_gate(np.array([dist[r, c] for r, c in pairs]), self.ref_gate_m,
@@ -164,32 +189,26 @@ class InterSessionAssociator:
         if self.n_ambiguous:
             log.info("%d of %d inter-session pairs left as new: another fruit lies within %.2fx their distance",
                      self.n_ambiguous, len(pairs), 1.0 / self.max_distance_ratio)
-        pairs = kept
-        anchors = {tracks[r].id: int(self.ref_ids[c]) for r, c in pairs}
+        return kept
+
+    def _final_ids(self, tracks: list[Track], anchors: dict[int, int]) -> tuple[dict, dict]:
+        """Every group of joined tracks takes its anchor's reference id, or a new id above all reference ids, in
+        the order the groups were first seen. Returns (track id -> final id, final id -> tracks)."""
         joins = merge_fragments(tracks, self.gate_m, anchors) if self.merge else {}
-        # every group of joined tracks takes the anchor's reference id, or a new id above all reference ids
         root = {t.id: joins.get(t.id, t.id) for t in tracks}
-        group_anchor: dict[int, int] = {}
+        group_id: dict[int, int] = {}
         for tid, rid in anchors.items():
-            group_anchor.setdefault(root[tid], rid)
-        lut, status, fruit_tracks = {}, {}, {}
+            group_id.setdefault(root[tid], rid)
+        lut, fruit_tracks = {}, {}
         next_new = self.first_new_id
         for t in sorted(tracks, key=lambda t: (t.first_frame, t.id)):
             g = root[t.id]
-            if g not in group_anchor:
-                group_anchor[g] = next_new
+            if g not in group_id:
+                group_id[g] = next_new
                 next_new += 1
-            fid = group_anchor[g]
-            lut[t.id] = fid
-            status[fid] = "matched" if fid < self.first_new_id else "new"
-            fruit_tracks.setdefault(fid, []).append(t)
-        return self._result(lut, fruit_tracks, status)
-
-    def _result(self, lut: dict, fruit_tracks: dict, status: dict) -> AssociationResult:
-        found = {fid for fid, s in status.items() if s == "matched"}
-        missing = np.array([i for i in self.ref_ids if int(i) not in found], dtype=np.int64)
-        final = np.array(sorted(fruit_tracks), dtype=np.int64)
-        return AssociationResult(lut, final, status, missing, fruit_tracks)
+            lut[t.id] = group_id[g]
+            fruit_tracks.setdefault(group_id[g], []).append(t)
+        return lut, fruit_tracks
 
 
 @dataclass
@@ -201,7 +220,7 @@ class ReferenceFrames:
     ids: list  # per frame (k,)
 
     def nearest(self, T_world_from_base: np.ndarray) -> int:
-        """The reference frame whose pose is closest in Frobenius norm of the 4x4 difference (reference code)."""
+        """The reference frame whose pose is closest in Frobenius norm of the 4x4 difference (the authors' code)."""
         return int(np.argmin(np.linalg.norm((self.poses - T_world_from_base[None]).reshape(len(self.poses), -1),
                                             axis=1)))
 
@@ -220,34 +239,26 @@ def read_reference_frames(ref_root, poses: np.ndarray, stems: list) -> Reference
     return ReferenceFrames(np.asarray(poses), boxes, ids)
 
 
-class Inter2DAssociator:
+class Inter2DAssociator(_ReferenceIds):
     """The paper's 2D baselines across sessions (Table IV): boxes of the current frame are matched to the boxes
     of the nearest reference frame (by pose), by centre distance (``centers2d``) or box IoU (``iou``); the rest
     by the same rule against the previous frame, else a new id above every reference id."""
 
     def __init__(self, method: str, ref_frames: ReferenceFrames, ref_ids: np.ndarray, gate_px: float,
                  min_iou: float, update: str = "overwrite"):
-        if method not in ("centers2d", "iou"):
-            raise ValueError(f"unknown 2D association method {method!r}")
-        self.method, self.ref = method, ref_frames
-        self.gate_px, self.min_iou = gate_px, min_iou
-        self.ref_ids = np.asarray(ref_ids, np.int64)
-        self.first_new_id = int(self.ref_ids.max()) + 1 if len(self.ref_ids) else 1
+        super().__init__(ref_ids)
+        self.rule = BoxRule(method, gate_px, min_iou)
+        self.ref = ref_frames
         self.book = TrackBook(update, first_id=self.first_new_id)
         self._prev_boxes = np.zeros((0, 4))
         self._prev_ids = np.zeros(0, np.int64)
 
-    def _pairs(self, a: np.ndarray, b: np.ndarray) -> list:
-        if self.method == "centers2d":
-            return greedy_one_to_one(pairwise_distances(box_centers(a), box_centers(b)), self.gate_px)
-        return greedy_one_to_one(1.0 - box_iou(a, b), 1.0 - self.min_iou)
-
     def step(self, obs: FrameObservations) -> np.ndarray:
         j = self.ref.nearest(obs.T_world_from_base)
-        matched = {r: int(self.ref.ids[j][c]) for r, c in self._pairs(obs.boxes_xyxy, self.ref.boxes[j])}
+        matched = {r: int(self.ref.ids[j][c]) for r, c in self.rule.pairs(obs.boxes_xyxy, self.ref.boxes[j])}
         rest = [k for k in range(len(obs)) if k not in matched]
         taken = set(matched.values())
-        for r, c in self._pairs(obs.boxes_xyxy[rest], self._prev_boxes):
+        for r, c in self.rule.pairs(obs.boxes_xyxy[rest], self._prev_boxes):
             if int(self._prev_ids[c]) not in taken:
                 matched[rest[r]] = int(self._prev_ids[c])
                 taken.add(int(self._prev_ids[c]))
@@ -255,9 +266,23 @@ class Inter2DAssociator:
         self._prev_boxes, self._prev_ids = obs.boxes_xyxy.copy(), ids.copy()
         return ids
 
-    def finish(self) -> AssociationResult:
-        groups = {tid: [t] for tid, t in self.book.tracks.items()}
-        status = {tid: ("matched" if tid < self.first_new_id else "new") for tid in groups}
-        found = {tid for tid, st in status.items() if st == "matched"}
-        missing = np.array([i for i in self.ref_ids if int(i) not in found], dtype=np.int64)
-        return AssociationResult({}, np.array(sorted(groups), dtype=np.int64), status, missing, groups)
+    def finish(self) -> SessionResult:
+        return self._result({}, {tid: [t] for tid, t in self.book.tracks.items()})
+
+
+def make_associator(cfg, ref) -> GreedyAssociator | HungarianAssociator | Inter2DAssociator:
+    """Factory from the configuration and the reference (a :class:`~fruittrack.outputs.MapOutput`): the 3D rule
+    of Lobefaro et al. 2025 (Sec. III-E) by ``association.final_assignment`` or, with ``tracking.method``
+    centers2d / iou, the paper's 2D baselines against the nearest reference frame (Table IV)."""
+    t, a = cfg.tracking, cfg.association
+    if t.method != "centers3d":
+        frames = read_reference_frames(ref.root, ref.poses, ref.stems)
+        return Inter2DAssociator(t.method, frames, ref.fruits.ids, t.gate_px, t.min_iou, t.update)
+    if a.final_assignment == "greedy":
+        return GreedyAssociator(ref.fruits.ids, ref.fruits.centroids, a.ref_gate_m, t.gate_m, t.update)
+    if a.final_assignment != "hungarian":
+        raise ValueError(f"unknown final assignment {a.final_assignment!r}")
+    return HungarianAssociator(ref.fruits.ids, ref.fruits.centroids, a.ref_gate_m, t.gate_m, t.update,
+                               t.merge_fragments, a.adaptive_gate, a.adaptive_min_pairs,
+                               ref.fruits.hue_deg if a.ripening_order else None, a.max_hue_regress_deg,
+                               a.max_distance_ratio)

@@ -1003,18 +1003,16 @@ def resolve(cfg: Config, gate_only: bool = False) -> dict:
     """The values derived from the configuration, computed once by the functions that use them and recorded
     under ``derived:`` in ``config.yaml`` and ``summary.json``. ``gate_only``: an ``associate`` run on a
     reference without far points (the ICP registers within the fruit gate)."""
-    from .odometry import icp_depth_range_m, icp_voxel_sizes_m
-    from .pipeline import icp_stride
+    from .session import icp_input
 
     given = cfg.odometry.mode == "given"
     out: dict = {"odometry_mode": cfg.odometry.mode, "fruit_gate_m": [cfg.dataset.depth_min_m, cfg.dataset.depth_max_m],
                  "map_image_stride": cfg.dataset.image_stride, "map_voxel_size_m": cfg.mapping.voxel_size_m}
     if not given:
-        lo, hi = icp_depth_range_m(cfg, gate_only)
-        voxel, frame_voxel = icp_voxel_sizes_m(cfg, gate_only)
-        out.update({"icp_depth_range_m": [float(lo), float(hi)], "icp_voxel_size_m": float(voxel),
-                    "icp_frame_voxel_size_m": float(frame_voxel), "icp_image_stride": int(icp_stride(cfg)),
-                    "icp_gate_only": bool(gate_only)})
+        v = icp_input(cfg, gate_only)
+        out.update({"icp_depth_range_m": [float(v.depth_min_m), float(v.depth_max_m)],
+                    "icp_voxel_size_m": float(v.voxel_size_m), "icp_frame_voxel_size_m": float(v.frame_voxel_size_m),
+                    "icp_image_stride": int(v.image_stride), "icp_gate_only": bool(gate_only)})
     return out
 
 

@@ -1,4 +1,4 @@
-"""From detections to fruit observations in 3D (seed 000 Sec. III-B).
+"""From detections to fruit observations in 3D (Lobefaro et al. 2025, Sec. III-B): :class:`FrameObservations`.
 
 Rules, in the paper's order:
 1. depth gate: an instance is kept only if the mean depth of its mask (valid pixels) lies inside the gate, so
@@ -15,11 +15,30 @@ Rules, in the paper's order:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .geometry import backproject, transform
 from .segmentation.base import Detections, mask_window
-from .tracking import FrameObservations
+
+
+@dataclass
+class FrameObservations:
+    """What a tracker sees of one frame: K detections that passed the depth gate (:func:`observe_instances`)."""
+
+    frame_index: int
+    centroids_world: np.ndarray  # (K,3)
+    boxes_xyxy: np.ndarray  # (K,4)
+    masks: np.ndarray  # (K,H,W) bool
+    diameters_m: np.ndarray  # (K,) size estimate per detection, nan if unknown
+    touches_border: np.ndarray  # (K,) bool: box touches the image border (partial view)
+    T_world_from_base: np.ndarray | None = None  # (4,4) pose of the frame
+    colors_rgb: np.ndarray | None = None  # (K,3) mean colour of each mask
+    windows: list | None = None  # K (rows, cols) slices: each mask's bounding window
+
+    def __len__(self) -> int:
+        return len(self.centroids_world)
 
 
 def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_world_from_base: np.ndarray,

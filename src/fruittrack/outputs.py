@@ -46,6 +46,21 @@ class FruitTable:
         z = np.zeros(0, np.int64)
         return FruitTable(z.copy(), np.zeros((0, 3)), z.copy(), z.copy(), z.copy(), np.zeros(0), np.zeros(0))
 
+    @staticmethod
+    def from_fruits(fruits: list) -> "FruitTable":
+        """One row per fruit, each a :class:`~fruittrack.tracking.Track` (all observations of the fruit, e.g.
+        ``SessionResult.fruits()``): median centroid, observation count, first and last frame, diameter and
+        ripeness hue by the track's own rules."""
+        if not fruits:
+            return FruitTable.empty()
+        return FruitTable(np.array([t.id for t in fruits], np.int64),
+                          np.array([t.robust_centroid() for t in fruits]),
+                          np.array([t.n_observations for t in fruits], np.int64),
+                          np.array([t.first_frame for t in fruits], np.int64),
+                          np.array([t.last_frame for t in fruits], np.int64),
+                          np.array([t.diameter() for t in fruits]),
+                          np.array([t.hue_deg() for t in fruits], dtype=np.float64))
+
     def __len__(self) -> int:
         return len(self.ids)
 
@@ -98,7 +113,7 @@ class MapProducts:
 
 
 def write_labelled_ply(path: Path, points: np.ndarray, colors: np.ndarray, labels: np.ndarray) -> None:
-    """Binary PLY with ``int instance_id`` through Open3D's tensor API (formats_and_metrics.md, Sec. 3)."""
+    """Binary PLY with ``int instance_id`` (0 = background) through Open3D's tensor API."""
     if labels.size and (labels.max() > np.iinfo(np.int32).max or labels.min() < np.iinfo(np.int32).min):
         raise OutputError(f"{path}: instance ids do not fit int32")
     if len(points) == 0:  # Open3D refuses to write a cloud without points; an empty map is still a valid map

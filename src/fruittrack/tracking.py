@@ -1,36 +1,24 @@
-"""Intra-session fruit tracking (seed 000 Sec. III-B) and the paper's 2D baselines (Table III).
+"""Intra-session fruit tracking (Lobefaro et al. 2025, Sec. III-B) and the paper's 2D baselines (Table III).
 
-Every tracker takes the detections of one frame (their 3D centroids in the world frame, boxes and masks) and
-returns one id per detection. Ids are positive integers, unique over the session. No two detections of one frame
-ever take the same id: candidate pairs are resolved one-to-one, nearest first.
+Every tracker (:class:`Tracker`) takes the detections of one frame (:class:`~fruittrack.instances.FrameObservations`:
+3D centroids in the world frame, boxes, masks) and returns one id per detection; at the end of the session
+``finish`` gives the final ids (:class:`SessionResult`). Ids are positive integers, unique over the session. No two
+detections of one frame ever take the same id: candidate pairs are resolved one-to-one, nearest first. The
+inter-session associators of :mod:`fruittrack.association` follow the same interface.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from .instances import FrameObservations
+
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class FrameObservations:
-    """What a tracker sees of one frame: K detections that passed the depth gate."""
-
-    frame_index: int
-    centroids_world: np.ndarray  # (K,3)
-    boxes_xyxy: np.ndarray  # (K,4)
-    masks: np.ndarray  # (K,H,W) bool
-    diameters_m: np.ndarray  # (K,) size estimate per detection, nan if unknown
-    touches_border: np.ndarray  # (K,) bool: box touches the image border (partial view)
-    T_world_from_base: np.ndarray | None = None  # (4,4) pose of the frame
-    colors_rgb: np.ndarray | None = None  # (K,3) mean colour of each mask
-    windows: list | None = None  # K (rows, cols) slices: each mask's bounding window
-
-    def __len__(self) -> int:
-        return len(self.centroids_world)
 
 
 def ripeness_hue_deg(rgb: np.ndarray) -> float:
@@ -106,12 +94,62 @@ class Track:
         return median_hue_deg(self.colors)
 
     def diameter(self) -> float:
+        """Median size estimate over the observations, from complete views (box off the image border) where any
+        has a size (Sec. III-B, :mod:`fruittrack.instances` rule 4)."""
         d = np.asarray(self.diameters, dtype=np.float64)
         full = np.asarray(self.complete_view, dtype=bool)
         ok = np.isfinite(d)
         if (ok & full).any():
             ok &= full
         return float(np.median(d[ok])) if ok.any() else float("nan")
+
+    @staticmethod
+    def joined(fid: int, tracks: list["Track"]) -> "Track":
+        """The tracks that carry one final id (fragments joined at the end of a session) as one track: their
+        observations in track order, seen from the first track's first frame to the last one's last."""
+        t = Track(fid, tracks[0].centroid, first_frame=min(s.first_frame for s in tracks),
+                  last_frame=max(s.last_frame for s in tracks))
+        for s in tracks:
+            t.observations += s.observations
+            t.diameters += s.diameters
+            t.complete_view += s.complete_view
+            t.frames += s.frames
+            t.colors += s.colors
+        return t
+
+
+@dataclass
+class SessionResult:
+    """The final ids of a session, from :meth:`Tracker.finish`."""
+
+    lut: dict  # provisional id -> final id (ids that keep theirs may be left out)
+    fruit_tracks: dict  # final id -> the tracks that carry it
+    status: dict = field(default_factory=dict)  # across sessions: final id -> "matched" | "new"
+    missing_ref_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # reference ids not seen
+    gate_used_m: float | None = None  # the inter-session gate after adaptation (3D association)
+    n_ambiguous: int = 0  # pairs left unmatched by the distance-ratio test (Hungarian association)
+
+    @property
+    def final_ids(self) -> np.ndarray:
+        """(M,) the session's fruit ids, sorted."""
+        return np.array(sorted(self.fruit_tracks), dtype=np.int64)
+
+    @property
+    def n_matched(self) -> int:
+        return sum(1 for s in self.status.values() if s == "matched")
+
+    def fruits(self) -> list[Track]:
+        """One :meth:`Track.joined` per final id, in id order."""
+        return [Track.joined(fid, self.fruit_tracks[fid]) for fid in sorted(self.fruit_tracks)]
+
+
+class Tracker(Protocol):
+    """What the session loop (:func:`fruittrack.session.run_session`) asks of a tracker: one id per observation
+    of every frame, then the final ids."""
+
+    def step(self, obs: FrameObservations) -> np.ndarray: ...
+
+    def finish(self) -> SessionResult: ...
 
 
 class TrackBook:
@@ -140,9 +178,9 @@ class TrackBook:
         t = self.tracks[tid]
         n = len(t.observations)
         if n and self.update == "cma":
-            t.centroid = (t.centroid * n + centroid) / (n + 1)  # cumulative moving average (seed 002 Eq. 7)
+            t.centroid = (t.centroid * n + centroid) / (n + 1)  # cumulative moving average (Lee et al. 2025 Eq. 7)
         else:
-            t.centroid = np.array(centroid, dtype=np.float64)  # overwrite with the newest (seed 000 Fig. 3)
+            t.centroid = np.array(centroid, dtype=np.float64)  # overwrite with the newest (Lobefaro et al. 2025 Fig. 3)
         t.observations.append(np.array(centroid, dtype=np.float64))
         t.diameters.append(float(diameter))
         t.complete_view.append(bool(complete))
@@ -151,7 +189,7 @@ class TrackBook:
             t.colors.append(np.asarray(color, dtype=np.float64))
         t.last_frame = frame
 
-    def record(self, obs: "FrameObservations", matched: dict[int, int], only: list | None = None) -> np.ndarray:
+    def record(self, obs: FrameObservations, matched: dict[int, int], only: list | None = None) -> np.ndarray:
         """Give detection k the id ``matched[k]`` (observed) or a new id, for every k (or those in ``only``).
 
         Returns the ids (len(obs),), 0 where a detection was not in ``only``.
@@ -174,18 +212,32 @@ class TrackBook:
         ids = self.ids() if ids is None else ids
         return np.array([self.tracks[int(i)].centroid for i in ids]).reshape(-1, 3)
 
+    def finish(self, merge_gate_m: float | None) -> SessionResult:
+        """Every track its own fruit, or with ``merge_gate_m`` fragments of one fruit joined
+        (:func:`merge_fragments`)."""
+        tracks = list(self.tracks.values())
+        lut = merge_fragments(tracks, merge_gate_m) if merge_gate_m is not None else {}
+        groups: dict[int, list[Track]] = {}
+        for t in tracks:
+            groups.setdefault(lut.get(t.id, t.id), []).append(t)
+        return SessionResult(lut, groups)
+
 
 class Centers3DTracker:
-    """Nearest neighbour of 3D centroids within a gate (seed 000 Sec. III-B, ``centers3d``)."""
+    """Nearest neighbour of 3D centroids within a gate (Lobefaro et al. 2025 Sec. III-B, ``centers3d``).
+    ``merge_gate_m``: join fragments of one fruit at the end of the session (None: keep every track)."""
 
-    def __init__(self, gate_m: float, update: str):
-        self.gate_m = gate_m
+    def __init__(self, gate_m: float, update: str, merge_gate_m: float | None = None):
+        self.gate_m, self.merge_gate_m = gate_m, merge_gate_m
         self.book = TrackBook(update)
 
     def step(self, obs: FrameObservations) -> np.ndarray:
         db_ids = self.book.ids()
         pairs = greedy_one_to_one(pairwise_distances(obs.centroids_world, self.book.centroids(db_ids)), self.gate_m)
         return self.book.record(obs, {r: int(db_ids[c]) for r, c in pairs})
+
+    def finish(self) -> SessionResult:
+        return self.book.finish(self.merge_gate_m)
 
 
 def box_centers(boxes: np.ndarray) -> np.ndarray:
@@ -206,36 +258,49 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
 
 
-class PreviousFrameTracker:
-    """The paper's 2D baselines: match against the detections of the previous frame only (Table III).
+class BoxRule:
+    """The paper's 2D matching rules (Table III): ``centers2d``, nearest box centre within ``gate_px``; ``iou``,
+    best box IoU >= ``min_iou`` (the authors' code)."""
 
-    ``centers2d``: nearest box centre within ``gate_px``; ``iou``: best box IoU >= ``min_iou`` (reference rule).
-    """
-
-    def __init__(self, method: str, gate_px: float, min_iou: float, update: str):
+    def __init__(self, method: str, gate_px: float, min_iou: float):
         if method not in ("centers2d", "iou"):
             raise ValueError(f"unknown 2D tracking method {method!r}")
         self.method, self.gate_px, self.min_iou = method, gate_px, min_iou
+
+    def pairs(self, boxes_a: np.ndarray, boxes_b: np.ndarray) -> list[tuple[int, int]]:
+        """One-to-one pairs (index in a, index in b) of boxes xyxy, best first."""
+        if self.method == "centers2d":
+            return greedy_one_to_one(pairwise_distances(box_centers(boxes_a), box_centers(boxes_b)), self.gate_px)
+        return greedy_one_to_one(1.0 - box_iou(boxes_a, boxes_b), 1.0 - self.min_iou)
+
+
+class PreviousFrameTracker:
+    """The paper's 2D baselines: match against the detections of the previous frame only (Table III), by
+    :class:`BoxRule`. ``merge_gate_m`` as :class:`Centers3DTracker`."""
+
+    def __init__(self, method: str, gate_px: float, min_iou: float, update: str, merge_gate_m: float | None = None):
+        self.rule = BoxRule(method, gate_px, min_iou)
+        self.merge_gate_m = merge_gate_m
         self.book = TrackBook(update)
         self._prev_boxes = np.zeros((0, 4))
         self._prev_ids = np.zeros(0, np.int64)
 
     def step(self, obs: FrameObservations) -> np.ndarray:
-        if self.method == "centers2d":
-            cost = pairwise_distances(box_centers(obs.boxes_xyxy), box_centers(self._prev_boxes))
-            pairs = greedy_one_to_one(cost, self.gate_px)
-        else:
-            pairs = greedy_one_to_one(1.0 - box_iou(obs.boxes_xyxy, self._prev_boxes), 1.0 - self.min_iou)
+        pairs = self.rule.pairs(obs.boxes_xyxy, self._prev_boxes)
         ids = self.book.record(obs, {r: int(self._prev_ids[c]) for r, c in pairs})
         self._prev_boxes, self._prev_ids = obs.boxes_xyxy.copy(), ids.copy()
         return ids
 
+    def finish(self) -> SessionResult:
+        return self.book.finish(self.merge_gate_m)
+
 
 def make_tracker(cfg) -> Centers3DTracker | PreviousFrameTracker:
-    """Factory from ``TrackingConfig``."""
+    """Factory from ``TrackingConfig``; fragments are joined with the 3D gate (``merge_fragments``)."""
+    merge_gate_m = cfg.gate_m if cfg.merge_fragments else None
     if cfg.method == "centers3d":
-        return Centers3DTracker(cfg.gate_m, cfg.update)
-    return PreviousFrameTracker(cfg.method, cfg.gate_px, cfg.min_iou, cfg.update)
+        return Centers3DTracker(cfg.gate_m, cfg.update, merge_gate_m)
+    return PreviousFrameTracker(cfg.method, cfg.gate_px, cfg.min_iou, cfg.update, merge_gate_m)
 
 
 def merge_fragments(tracks: list[Track], gate_m: float, anchors: dict[int, int] | None = None) -> dict[int, int]:

@@ -1,4 +1,5 @@
-"""Pictures for people: labelled maps and the two-session association figure (in the spirit of seed 000 Fig. 1).
+"""Pictures for people: labelled maps and the two-session association figure (in the spirit of Lobefaro et al.
+2025, Fig. 1).
 
 Maps are drawn as seen from the cameras that recorded them: points are projected onto the plane spanned by the
 mean camera right and up axes, far points first, so the picture looks like a photo of the row with every fruit

@@ -1,7 +1,7 @@
 """``fruittrack count``: the confirmed fruit table, the total and the density grid of a (multi-pass) drive.
 
 Input A, an RGB-D sequence: the per-frame stages of ``map`` (segmenter, poses from ICP or ``poses.txt``, instance
-centroids in the world frame, :func:`fruittrack.pipeline.run_session`) feed the fruit database of Lee et al. 2025
+centroids in the world frame, :func:`fruittrack.session.run_session`) feed the fruit database of Lee et al. 2025
 instead of the frame-to-frame tracker. Input B, Lee et al.'s LiDAR path: a point-cloud map, LiDAR poses with
 timestamps, the camera-from-LiDAR calibration and per-image boxes (a box file, or any segmenter on the images);
 each box's position comes from the map (:mod:`.frustum`). Both end in the same database, confirmation, duplicate
@@ -106,7 +106,7 @@ def read_passes(path: Optional[Path], n: int) -> Optional[np.ndarray]:
 
 
 class _DatabaseTracker:
-    """The fruit database behind the tracker interface of :func:`fruittrack.pipeline.run_session`."""
+    """The fruit database behind the tracker interface of :func:`fruittrack.session.run_session`."""
 
     def __init__(self, db: FruitDatabase, passes: Optional[np.ndarray], per_pass: bool):
         self.db, self.passes, self.per_pass = db, passes, per_pass
@@ -173,7 +173,8 @@ def run_count(seq_dir: Path, out: Path, cfg: Config, overwrite: bool = False, pr
 
 def _run_rgbd(seq_dir: Path, out: Path, cfg: Config, overwrite: bool, progress: Progress) -> dict:
     from ..io import atomic_output_dir, format_kitti_poses
-    from ..pipeline import _open_sequence, _relabel_outputs, check_run_outputs, run_session
+    from ..pipeline import _open_sequence, check_run_outputs, relabel_outputs
+    from ..session import make_pose_source, run_session
 
     check_run_outputs(out, cfg, overwrite, ("the input sequence SEQ", seq_dir))
     seq = _open_sequence(seq_dir, cfg)
@@ -184,9 +185,10 @@ def _run_rgbd(seq_dir: Path, out: Path, cfg: Config, overwrite: bool, progress: 
     tracker = _DatabaseTracker(FruitDatabase(c.resolved_gate_m()), passes, c.scope == "per_pass")
     t0 = time.perf_counter()
     with atomic_output_dir(out, overwrite) as stage:
-        run = run_session(seq, stage / "masks", cfg, tracker, np.eye(4), progress=progress)
+        poses = make_pose_source(cfg, seq, np.eye(4))
+        run = run_session(seq, stage / "masks", cfg, tracker, poses, progress=progress)
         res = finish(tracker.db.instances(), c.min_observations, merge_radius_m(cfg), c.merge_max_shared_fraction)
-        _relabel_outputs(run, res.final_id_of(), seq, stage / "masks")
+        relabel_outputs(run, res.final_id_of(), seq, stage / "masks")
         (stage / "poses.txt").write_text(format_kitti_poses(run.poses))
         points = run.voxel_map.extract()[0]
         extra = {"input": "rgbd", "odometry": cfg.odometry.mode, "odometry_failures": run.odometry_failures,

@@ -138,7 +138,8 @@ def run_track_video(seq: Path, out: Path, cfg: Config, overwrite: bool = False,
                 track_rows.append((f, lm.id, b, lm.scores.get(f, 1.0)))
         fruit_count = len(result.fruits)
     else:
-        from ..tracking import FrameObservations, PreviousFrameTracker
+        from ..instances import FrameObservations
+        from ..tracking import PreviousFrameTracker
 
         tracker = PreviousFrameTracker(m.method, cfg.tracking.gate_px, cfg.tracking.min_iou, cfg.tracking.update)
         per_id: dict = {}
