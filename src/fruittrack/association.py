@@ -62,8 +62,9 @@ def hungarian_gated(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
 def adaptive_gate(distances: np.ndarray, gate: float, min_pairs: int, floor: float = 0.0) -> float:
     """Tukey's far-out fence on the displacements of a first assignment: Q3 + 3 IQR, never above ``gate``.
 
-    Fruits of one row move by similar amounts between two sessions (Lobefaro et al. 2025, Table V: 3-5 cm after days, ~17 cm
-    on a row that was worked on); a pair far outside that spread is more likely a new fruit beside a harvested one.
+    Fruits of one row move by similar amounts between two sessions (Lobefaro et al. 2025, Table V: 3-5 cm after
+    days, ~17 cm on a row that was worked on); a pair far outside that spread is more likely a new fruit beside a
+    harvested one.
     The fence suits the skewed distribution of displacement lengths better than a symmetric rule. It never drops
     below ``floor`` (the intra-session gate): two sessions are not asked to agree better than two frames of one.
     """

@@ -2,8 +2,8 @@
 
 Defaults live here, in code, with units in the names. A YAML file overrides them (``--config FILE``) and
 ``--set section.key=value`` flags override the file. Only factories read this object: components take plain typed
-arguments. Where a default comes from seed 000 or its reference code it says so; see docs in README for how a user
-should set the thresholds that matter.
+arguments. Where a default comes from Lobefaro et al. 2025 or the authors' code it says so; see docs in README for
+how a user should set the thresholds that matter.
 """
 
 from __future__ import annotations
@@ -72,8 +72,9 @@ class DatasetConfig:
     depth_scale: Optional[Pos] = None
     # -1: all frames.
     max_frames: Annotated[int, Range(-1, None)] = -1
-    # Synthetic depth corruption for robustness studies (seed 000 Table VI): Gaussian noise, then a fraction of
-    # pixels set invalid; noisy values are clipped to [0, max depth] as in the reference. Seeded by ``seed``.
+    # Synthetic depth corruption for robustness studies (Lobefaro et al. 2025, Table VI): Gaussian noise, then a
+    # fraction of pixels set invalid; noisy values are clipped to [0, max depth] as in the authors' code. Seeded by
+    # ``seed``.
     noise_sigma_m: NonNeg = 0.0
     noise_invalid_fraction: Annotated[float, Range(0, 1, hi_open=True)] = 0.0
     # Frames read and segmented ahead in a background thread while the current one is registered and mapped
@@ -103,7 +104,7 @@ class OnnxConfig:
 
 @dataclass
 class EmulatorConfig:
-    """Ground truth degraded to a YOLO-like detector (seed 000 Table III: precision ~0.9, recall ~0.5)."""
+    """Ground truth degraded to a YOLO-like detector (Lobefaro et al. 2025, Table III: precision ~0.9, recall ~0.5)."""
 
     recall: Fraction = 0.5
     # ~0.8 blobs per frame gives precision ~0.9 on the simulated rows (about 15 detectable fruits per frame)
@@ -223,7 +224,7 @@ class OdometryConfig:
 
 @dataclass
 class TrackingConfig:
-    # centers3d: 3D nearest neighbour (seed 000); centers2d / iou: the paper's 2D baselines (Table III).
+    # centers3d: 3D nearest neighbour (Lobefaro et al. 2025); centers2d / iou: the paper's 2D baselines (Table III).
     method: Literal["centers3d", "centers2d", "iou"] = "centers3d"
     # Reference: instance_centers_th = 0.005 m^2 on squared distance, i.e. 0.0707 m.
     gate_m: Pos = 0.0707
@@ -231,7 +232,8 @@ class TrackingConfig:
     # point pushed one estimated radius further along the viewing ray, i.e. the fruit's centre for a round fruit,
     # which does not depend on where the fruit was seen from.
     centroid: Literal["surface", "center"] = "center"
-    # overwrite: the stored centroid is replaced by the newest (Sec. III-B, Fig. 3); cma: running mean (seed 002 Eq. 7).
+    # overwrite: the stored centroid is replaced by the newest (Sec. III-B, Fig. 3); cma: running mean (Lee et al.
+    # 2025, Eq. 7).
     update: Literal["overwrite", "cma"] = "overwrite"
     # Reference centers2d: squared pixel distance <= 300.
     gate_px: Pos = 17.32
@@ -375,7 +377,7 @@ class SimulationConfig:
     the row of plants standing at y = camera_distance_m (the robot's left side).
     """
 
-    # --- the row (seed 000 Sec. IV-A: sweet peppers in a glasshouse)
+    # --- the row (Lobefaro et al. 2025, Sec. IV-A: sweet peppers in a glasshouse)
     row_length_m: Pos = 4.0
     plant_spacing_m: Pos = 0.4
     fruits_per_plant: NonNeg = 8.0
@@ -422,7 +424,7 @@ class SimulationConfig:
     depth_min_range_m: NonNeg = 0.2
     depth_max_range_m: Pos = 6.0
     color_noise_std: NonNeg = 3.0
-    # --- between sessions: mean fruit displacement (seed 000 Table V: ~3-5 cm easy, ~17 cm for row 4)
+    # --- between sessions: mean fruit displacement (Lobefaro et al. 2025, Table V: ~3-5 cm easy, ~17 cm for row 4)
     displacement_m: NonNeg = 0.03
     harvest_fraction: Fraction = 0.15
     new_fraction: Fraction = 0.15

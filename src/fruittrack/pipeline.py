@@ -69,8 +69,8 @@ def relabel_outputs(run: SessionRun, lut: dict, seq: Sequence, masks_out: Path) 
             write_label_png(path, apply_lut(read_label_png(path).astype(np.int64), lut))
 
 
-def finish_session(run: SessionRun, tracker: Tracker, seq: Sequence, masks_out: Path) -> tuple[SessionResult,
-                                                                                               FruitTable]:
+def finish_session(run: SessionRun, tracker: Tracker, seq: Sequence,
+                   masks_out: Path) -> tuple[SessionResult, FruitTable]:
     """The one finishing path of ``map`` and ``associate``: the tracker's final ids, applied to the map and the
     masks, and one row per final fruit from the tracks that carry its id."""
     with run.timer("finalize"):
