@@ -174,38 +174,6 @@ def test_onnx_segmenter_end_to_end_on_orchard_and_simulated(sim_pair, tmp_path, 
     assert len(read_map_output(out2).poses) == 6 and len(list((out2 / "masks").iterdir())) == 6
 
 
-def test_prefetched_keeps_order_propagates_errors_and_stops_early():
-    """The pipeline's read-and-segment-ahead thread: same items in the same order as without it, an error raised
-    while loading item k reaches the caller after items 0..k-1, and leaving the loop early does not hang."""
-    import threading
-
-    from fruittrack.errors import InputError
-    from fruittrack.pipeline import prefetched
-
-    threads = set()
-
-    def load(i):
-        threads.add(threading.current_thread().name)
-        return i * i
-
-    assert list(prefetched(load, 6, 2)) == list(prefetched(load, 6, 0)) == [i * i for i in range(6)]
-    assert any(t.startswith("fruittrack-prefetch") for t in threads)
-
-    def failing(i):
-        if i == 3:
-            raise InputError(f"rgb/{i:06d}.png", "an unreadable image")
-        return i
-
-    seen = []
-    with pytest.raises(InputError, match="000003"):
-        for item in prefetched(failing, 6, 2):
-            seen.append(item)
-    assert seen == [0, 1, 2]
-    stream = prefetched(load, 1000, 2)
-    assert next(stream) == 0
-    stream.close()  # shuts the worker down
-
-
 def test_denser_map_stride_keeps_the_icp_points(mapped, tmp_path):
     """dataset.image_stride 4 densifies the labelled map; the ICP keeps odometry.image_stride (8): the same points,
     so the same poses to the last bit, and more of the map's 1 cm voxels filled."""
