@@ -250,7 +250,8 @@ def register_bootstrap(seq: Sequence, cfg: Config, gate_only: bool, anchors, T_g
 def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrite: bool = False,
                   progress: Progress = None) -> RunResult:
     """``fruittrack associate``: a later session registered to the reference map (registration.py, Sec. III-D),
-    with the reference's fruit ids (Sec. III-E, :mod:`fruittrack.association`) and their changes (Sec. III-F)."""
+    with the reference's fruit ids (Sec. III-E, :mod:`fruittrack.association`), mapped in the reference's frame
+    (Sec. III-F: ``associations.csv`` and the two maps side by side, ``association.png``)."""
     from .association import make_associator
     from .registration import AnchorMap, ReferenceTracker
 
