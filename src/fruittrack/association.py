@@ -33,8 +33,6 @@ from .tracking import (BoxRule, Centers3DTracker, SessionResult, Track, TrackBoo
 
 log = logging.getLogger(__name__)
 
-AssociationResult = SessionResult  # the name the associators' results had before the common tracker interface
-
 
 def hungarian_gated(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
     """Minimum-cost one-to-one pairs where leaving a row or a column unpaired costs ``gate / 2``.
