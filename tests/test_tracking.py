@@ -61,3 +61,20 @@ def test_merge_fragments_joins_disjoint_nearby_tracks_only():
     assert len(tr.book.tracks) == 4
     joins = merge_fragments(list(tr.book.tracks.values()), 0.05)
     assert joins == {2: 1}
+
+
+def test_finish_joins_fragments_only_when_asked_and_groups_their_tracks():
+    from fruittrack.config import TrackingConfig
+    from fruittrack.tracking import make_tracker
+
+    for merge_gate_m, lut in ((0.05, {2: 1}), (None, {})):
+        tr = Centers3DTracker(gate_m=0.05, update="overwrite", merge_gate_m=merge_gate_m)
+        for f, x in enumerate([1.0, 1.04, 0.985]):  # the third is 5.5 cm from the overwritten centroid: track 2
+            tr.step(obs(f, [[x, 0, 0]]))
+        res = tr.finish()
+        assert res.lut == lut and list(res.final_ids) == sorted({1, 2} - set(lut))
+        assert [t.n_observations for t in res.fruits()] == ([3] if lut else [2, 1])
+    tr = make_tracker(TrackingConfig(method="iou"))  # the 2D baselines join fragments with the 3D gate too
+    tr.step(obs(0, [[1.0, 0, 0]], [[0, 0, 10, 10]]))
+    tr.step(obs(1, [[1.01, 0, 0]], [[50, 0, 60, 10]]))  # no box overlap: a new track, 1 cm away in 3D
+    assert tr.finish().lut == ({2: 1} if TrackingConfig().merge_fragments else {})

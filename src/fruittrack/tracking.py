@@ -212,7 +212,7 @@ class TrackBook:
         ids = self.ids() if ids is None else ids
         return np.array([self.tracks[int(i)].centroid for i in ids]).reshape(-1, 3)
 
-    def finish(self, merge_gate_m: float | None) -> SessionResult:
+    def result(self, merge_gate_m: float | None) -> SessionResult:
         """Every track its own fruit, or with ``merge_gate_m`` fragments of one fruit joined
         (:func:`merge_fragments`)."""
         tracks = list(self.tracks.values())
@@ -237,7 +237,7 @@ class Centers3DTracker:
         return self.book.record(obs, {r: int(db_ids[c]) for r, c in pairs})
 
     def finish(self) -> SessionResult:
-        return self.book.finish(self.merge_gate_m)
+        return self.book.result(self.merge_gate_m)
 
 
 def box_centers(boxes: np.ndarray) -> np.ndarray:
@@ -292,7 +292,7 @@ class PreviousFrameTracker:
         return ids
 
     def finish(self) -> SessionResult:
-        return self.book.finish(self.merge_gate_m)
+        return self.book.result(self.merge_gate_m)
 
 
 def make_tracker(cfg) -> Centers3DTracker | PreviousFrameTracker:
