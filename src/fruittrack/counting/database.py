@@ -305,7 +305,8 @@ def pass_offsets(positions: np.ndarray, candidates: np.ndarray, owner: np.ndarra
     p-1's offset (the drift since then is one turn's, within ``radius_m``); every confirmed instance of p votes
     with its displacements to the corrected earlier instances within ``radius_m``, and the displacement most
     instances agree with (within ``tolerance_m``) is averaged over its inliers. With fewer than ``min_support``
-    agreeing instances the pass keeps p-1's offset.
+    agreeing instances, or a shift within ``tolerance_m`` (the gate: such drift does not split fruits, and the
+    few instances left to vote then are chance neighbours), the pass keeps p-1's offset (support 0).
     """
     from scipy.spatial import cKDTree
 
@@ -325,9 +326,11 @@ def pass_offsets(positions: np.ndarray, candidates: np.ndarray, owner: np.ndarra
                 close = cKDTree(d).query_ball_point(d, tolerance_m)
                 agree = np.array([len(np.unique(who[c])) for c in close])
                 best = int(np.lexsort((np.linalg.norm(d, axis=1), -agree))[0])
-                support[p] = agree[best]
-                if agree[best] >= min_support:
-                    offsets[p] = offsets[p] + d[close[best]].mean(0)
+                step = d[close[best]].mean(0)
+                # a shift within the gate is left to the association, which absorbs it anyway
+                if agree[best] >= min_support and np.linalg.norm(step) > tolerance_m:
+                    offsets[p] = offsets[p] + step
+                    support[p] = agree[best]
         corrected[owner == p] = positions[owner == p] + offsets[p]
     return offsets, support
 
