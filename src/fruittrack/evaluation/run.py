@@ -6,9 +6,13 @@ the predicted PNGs); see :func:`frames.load_frame_set`. Every group of metrics r
 otherwise listed in ``skipped`` with the reason; malformed inputs raise :class:`InputError`.
 
 GT fruits of rows other than ``evaluation.gt_rows`` (``gt_visibility.csv``, when present) are ignore regions in
-every metric. Table I needs both maps in the GT world: see the ``align_maps_first_pose`` branch below (the
-reference run's first pose, plus ``gt_T_scene_from_world.txt`` of both sessions when each GT session has its own
-world frame, as the simulator writes them).
+every metric. Table I needs both maps in the GT world: see :func:`map_alignment` (the reference run's first pose,
+plus ``gt_T_scene_from_world.txt`` of both sessions when each GT session has its own world frame, as the simulator
+writes them).
+
+One function per group of metrics (tables of Lobefaro et al. 2025), each returning its result or a :class:`Skipped`
+reason: :func:`evaluate_frames` (Table III and MOT), :func:`evaluate_inter_session` (Table IV), :func:`evaluate_map`
+(Table I), :func:`evaluate_count`, :func:`evaluate_poses` and :func:`evaluate_runtime` (Table II).
 """
 
 from __future__ import annotations
@@ -231,6 +235,135 @@ def _spheres(points: np.ndarray, labels: np.ndarray, T: Optional[np.ndarray]) ->
     return map_level.instance_spheres(pts, labels)
 
 
+@dataclass(frozen=True)
+class Skipped:
+    """Why a group of metrics was not computed (listed in the report's ``skipped``)."""
+
+    reason: str
+
+
+@dataclass
+class FrameMetrics:
+    """Table III (detection, intra-session association) and the MOT metrics, from the 2D masks."""
+
+    frames: dict
+    matches: list
+    detection: object
+    association: object
+    mot: object
+
+
+def evaluate_frames(cur: Session, ecfg) -> FrameMetrics | Skipped:
+    """Table III and the MOT metrics of the current session's frames."""
+    if cur.frames is None:
+        return Skipped(cur.skipped["2d"])
+    fs = cur.frames
+    frames = {"evaluated": len(fs), "first": fs.stems[0], "last": fs.stems[-1],
+              "missing_pred_masks": len(fs.missing_pred), "not_evaluated": fs.not_evaluated,
+              "image_size": [int(fs.shape[1]), int(fs.shape[0])],
+              "ignored_gt_fruits": len(cur.ignored_gt_ids),
+              "ignored_gt_instances": int(sum(f.ignored_gt for f in fs.frames)),
+              "ignored_predictions": int(sum(f.ignored_pred for f in fs.frames))}
+    matches = det.match_frames(fs.frames, ecfg.duplicate_predictions)
+    return FrameMetrics(frames, matches, det.evaluate_detection(matches), det.evaluate_intra_association(matches),
+                        mot_mod.evaluate_mot(fs.frames, ecfg.mot_similarity, ecfg.mot_threshold))
+
+
+def evaluate_inter_session(cur: Session, ref: Optional[Session], matches, ecfg):
+    """Table IV: the current session's predicted ids against the ids the reference run gave the same GT fruits."""
+    if ref is None:
+        return Skipped("no reference pair (--ref-gt/--ref-pred)")
+    if cur.frames is None or ref.frames is None:
+        return Skipped("no 2D masks for the reference session: " + ref.skipped.get("2d", "")
+                       if ref.frames is None else "no 2D masks for the current session")
+    ref_matches = det.match_frames(ref.frames.frames, ecfg.duplicate_predictions)
+    mapping = det.gt_to_pred_mapping(ref_matches)
+    return det.evaluate_inter_association(matches, mapping)
+
+
+def map_alignment(cur: Session, ref: Session, ecfg) -> tuple[Optional[np.ndarray], Optional[np.ndarray], str]:
+    """The transforms of the current and the reference map into the GT world, and how they were found."""
+    if not ecfg.align_maps_first_pose:
+        return None, None, "none"
+    # An associate run lives in its reference run's frame: the reference's transform for both maps (then from the
+    # reference's GT world to the current one when both give gt_T_scene_from_world), so the error of the run's
+    # initial alignment is not absorbed.
+    if cur.is_associate and (ref.T_gt_from_pred is not None or cur.T_gt_from_pred is not None):
+        use_ref = ref.T_gt_from_pred is not None
+        T_cur = T_ref = ref.T_gt_from_pred if use_ref else cur.T_gt_from_pred
+        how = "first_pose_of_reference" if use_ref else "first_pose_of_current"
+        if use_ref and ref.T_scene_from_world is not None and cur.T_scene_from_world is not None:
+            T_cur = invert(cur.T_scene_from_world) @ ref.T_scene_from_world @ T_ref
+            how += "+gt_T_scene_from_world"
+        return T_cur, T_ref, how
+    if ref.T_gt_from_pred is not None and cur.T_gt_from_pred is not None:
+        return cur.T_gt_from_pred, ref.T_gt_from_pred, "first_pose_of_each_session"
+    return None, None, "none (no gt_poses.txt)"
+
+
+def evaluate_map(cur: Session, ref: Optional[Session], paths: tuple, ecfg):
+    """Table I: fruit matching between the two sessions judged on the 3D maps. ``paths``: (gt, pred, ref_gt,
+    ref_pred) as given, for the skip reason."""
+    if ref is None:
+        return Skipped("no reference pair (--ref-gt/--ref-pred)")
+    gt, pred, ref_gt, ref_pred = paths
+    missing = [f"{name}" for name, ok in (
+        (f"{gt}/gt_map.ply", cur.gt_map is not None), (f"{pred}/map.npz", cur.output is not None),
+        (f"{ref_gt}/gt_map.ply", ref.gt_map is not None), (f"{ref_pred}/map.npz", ref.output is not None)) if not ok]
+    if missing:
+        return Skipped("missing " + ", ".join(missing))
+    T_cur, T_ref, how = map_alignment(cur, ref, ecfg)
+    return map_level.evaluate_map_association(
+        _spheres(cur.output.points, cur.output.labels, T_cur), map_level.instance_spheres(*cur.gt_map),
+        _spheres(ref.output.points, ref.output.labels, T_ref), map_level.instance_spheres(*ref.gt_map),
+        ecfg.sphere_iou_threshold, how)
+
+
+def evaluate_count(cur: Session, matches, ecfg):
+    """Predicted against GT number of fruits (from the masks or from fruits.csv and gt_fruits.csv)."""
+    n_obs = cur.output.fruits.n_observations if cur.output is not None else None
+    frames_list = cur.frames.frames if cur.frames is not None else None
+    if (frames_list is None and cur.gt_fruits is None) or (frames_list is None and n_obs is None):
+        return Skipped("needs GT masks or gt_fruits.csv, and predicted masks or fruits.csv")
+    return counting_mod.evaluate_counting(frames_list, matches, n_obs, cur.gt_fruits, ecfg.min_observations)
+
+
+def evaluate_poses(cur: Session, ecfg):
+    """ATE and RPE of the run's poses against gt_poses.txt."""
+    if cur.gt_poses is None:
+        return Skipped(cur.skipped["trajectory"])
+    return evaluate_trajectory(cur.gt_poses, cur.pred_poses, ecfg.rpe_segment_lengths_m, ecfg.rpe_step_frames)
+
+
+def evaluate_runtime(cur: Session):
+    """Table II's runtime, from the run's summary.json."""
+    runtime = runtime_from_summary(cur.summary)
+    return Skipped("no summary.json in the prediction folder") if runtime is None else runtime
+
+
+def _record(report: EvalReport, key: str, outcome) -> None:
+    if isinstance(outcome, Skipped):
+        report.skipped[key] = outcome.reason
+    else:
+        setattr(report, key, outcome)
+
+
+def _write(report: EvalReport, cur: Session, ecfg, out: Path, overwrite: bool) -> None:
+    """metrics.json, metrics.md and the MOTChallenge files (with TrackEval's cross-check) into ``out``, atomically."""
+    from ..io import atomic_output_dir
+
+    with atomic_output_dir(out, overwrite=overwrite) as stage:
+        if cur.frames is not None:
+            fs = cur.frames
+            fps = float(report.runtime.fps) if report.runtime and report.runtime.fps else 0.0
+            files = mot_mod.write_motchallenge(fs.frames, stage / "mot", report.sequence,
+                                               (fs.shape[1], fs.shape[0]), fps)
+            if ecfg.trackeval_crosscheck:
+                report.mot = dataclasses.replace(report.mot, trackeval=_crosscheck(files, report.mot))
+        report.out = out
+        write_report_files(report, stage)
+
+
 def run_eval(gt: Path, pred: Path, cfg, ref_gt: Optional[Path] = None, ref_pred: Optional[Path] = None,
              out: Optional[Path] = None, overwrite: bool = False) -> EvalReport:
     """Evaluate the run ``pred`` against the GT sequence ``gt`` (and the pair ``ref_gt``/``ref_pred``).
@@ -238,8 +371,6 @@ def run_eval(gt: Path, pred: Path, cfg, ref_gt: Optional[Path] = None, ref_pred:
     Writes ``metrics.json``, ``metrics.md`` and ``mot/`` into ``out`` atomically. The default ``out`` is
     ``PRED/eval``, derived data that is replaced on every run; an explicit ``out`` that exists needs ``overwrite``.
     """
-    from ..io import atomic_output_dir
-
     ecfg = cfg.evaluation
     _check_config(ecfg)
     if (ref_gt is None) != (ref_pred is None):
@@ -263,97 +394,23 @@ def run_eval(gt: Path, pred: Path, cfg, ref_gt: Optional[Path] = None, ref_pred:
     if ref is not None:
         report.ref_gt, report.ref_pred, report.reference = Path(ref_gt), Path(ref_pred), Path(ref_gt).resolve().name
 
-    # ---- 2D: Table III detection + association, MOT metrics
+    frame_metrics = evaluate_frames(cur, ecfg)
     matches = None
-    if cur.frames is not None:
-        fs = cur.frames
-        report.frames = {"evaluated": len(fs), "first": fs.stems[0], "last": fs.stems[-1],
-                         "missing_pred_masks": len(fs.missing_pred), "not_evaluated": fs.not_evaluated,
-                         "image_size": [int(fs.shape[1]), int(fs.shape[0])],
-                         "ignored_gt_fruits": len(cur.ignored_gt_ids),
-                         "ignored_gt_instances": int(sum(f.ignored_gt for f in fs.frames)),
-                         "ignored_predictions": int(sum(f.ignored_pred for f in fs.frames))}
-        matches = det.match_frames(fs.frames, ecfg.duplicate_predictions)
-        report.detection = det.evaluate_detection(matches)
-        report.association = det.evaluate_intra_association(matches)
-        report.mot = mot_mod.evaluate_mot(fs.frames, ecfg.mot_similarity, ecfg.mot_threshold)
-
-    # ---- Table IV: inter-session association
-    if ref is None:
-        report.skipped["inter_association"] = "no reference pair (--ref-gt/--ref-pred)"
-    elif cur.frames is None or ref.frames is None:
-        report.skipped["inter_association"] = ("no 2D masks for the reference session: " + ref.skipped.get("2d", "")
-                                               if ref.frames is None else "no 2D masks for the current session")
+    if isinstance(frame_metrics, Skipped):
+        report.skipped["2d"] = frame_metrics.reason
     else:
-        ref_matches = det.match_frames(ref.frames.frames, ecfg.duplicate_predictions)
-        mapping = det.gt_to_pred_mapping(ref_matches)
-        report.inter_association = det.evaluate_inter_association(matches, mapping)
-
-    # ---- Table I: map-level association
-    if ref is None:
-        report.skipped["map"] = "no reference pair (--ref-gt/--ref-pred)"
-    else:
-        missing = [f"{name}" for name, ok in (
-            (f"{gt}/gt_map.ply", cur.gt_map is not None), (f"{pred}/map.npz", cur.output is not None),
-            (f"{ref_gt}/gt_map.ply", ref.gt_map is not None), (f"{ref_pred}/map.npz", ref.output is not None)) if not ok]
-        if missing:
-            report.skipped["map"] = "missing " + ", ".join(missing)
-        else:
-            T_cur, T_ref, how = None, None, "none"
-            if ecfg.align_maps_first_pose:
-                # An associate run lives in its reference run's frame: the reference's transform for both maps
-                # (then from the reference's GT world to the current one when both give gt_T_scene_from_world),
-                # so the error of the run's initial alignment is not absorbed.
-                if cur.is_associate and (ref.T_gt_from_pred is not None or cur.T_gt_from_pred is not None):
-                    use_ref = ref.T_gt_from_pred is not None
-                    T_cur = T_ref = ref.T_gt_from_pred if use_ref else cur.T_gt_from_pred
-                    how = "first_pose_of_reference" if use_ref else "first_pose_of_current"
-                    if use_ref and ref.T_scene_from_world is not None and cur.T_scene_from_world is not None:
-                        T_cur = invert(cur.T_scene_from_world) @ ref.T_scene_from_world @ T_ref
-                        how += "+gt_T_scene_from_world"
-                elif ref.T_gt_from_pred is not None and cur.T_gt_from_pred is not None:
-                    T_cur, T_ref, how = cur.T_gt_from_pred, ref.T_gt_from_pred, "first_pose_of_each_session"
-                else:
-                    how = "none (no gt_poses.txt)"
-            report.map = map_level.evaluate_map_association(
-                _spheres(cur.output.points, cur.output.labels, T_cur), map_level.instance_spheres(*cur.gt_map),
-                _spheres(ref.output.points, ref.output.labels, T_ref), map_level.instance_spheres(*ref.gt_map),
-                ecfg.sphere_iou_threshold, how)
-
-    # ---- counting
-    n_obs = cur.output.fruits.n_observations if cur.output is not None else None
-    frames_list = cur.frames.frames if cur.frames is not None else None
-    if (frames_list is None and cur.gt_fruits is None) or (frames_list is None and n_obs is None):
-        report.skipped["counting"] = "needs GT masks or gt_fruits.csv, and predicted masks or fruits.csv"
-    else:
-        report.counting = counting_mod.evaluate_counting(frames_list, matches, n_obs, cur.gt_fruits,
-                                                         ecfg.min_observations)
-
-    # ---- trajectory
-    if cur.gt_poses is not None:
-        report.trajectory = evaluate_trajectory(cur.gt_poses, cur.pred_poses, ecfg.rpe_segment_lengths_m,
-                                                ecfg.rpe_step_frames)
-
-    # ---- runtime
-    report.runtime = runtime_from_summary(cur.summary)
-    if report.runtime is None:
-        report.skipped["runtime"] = "no summary.json in the prediction folder"
-
+        matches = frame_metrics.matches
+        report.frames, report.detection = frame_metrics.frames, frame_metrics.detection
+        report.association, report.mot = frame_metrics.association, frame_metrics.mot
+    _record(report, "inter_association", evaluate_inter_session(cur, ref, matches, ecfg))
+    _record(report, "map", evaluate_map(cur, ref, (gt, pred, ref_gt, ref_pred), ecfg))
+    _record(report, "counting", evaluate_count(cur, matches, ecfg))
+    _record(report, "trajectory", evaluate_poses(cur, ecfg))
+    _record(report, "runtime", evaluate_runtime(cur))
     if all(getattr(report, k) is None for k in ("detection", "map", "counting", "trajectory")):
         raise InputError(gt, "nothing to evaluate: expected instances_masks/ (with PRED/masks/), gt_poses.txt, "
                              "gt_fruits.csv or gt_map.ply + gt_labels.txt (with a reference pair)")
-
-    # ---- write
-    with atomic_output_dir(out, overwrite=overwrite or default_out) as stage:
-        if cur.frames is not None:
-            fs = cur.frames
-            fps = float(report.runtime.fps) if report.runtime and report.runtime.fps else 0.0
-            files = mot_mod.write_motchallenge(fs.frames, stage / "mot", report.sequence,
-                                               (fs.shape[1], fs.shape[0]), fps)
-            if ecfg.trackeval_crosscheck:
-                report.mot = dataclasses.replace(report.mot, trackeval=_crosscheck(files, report.mot))
-        report.out = out
-        write_report_files(report, stage)
+    _write(report, cur, ecfg, out, overwrite or default_out)
     log.info("wrote %s", out)
     return report
 
