@@ -1,4 +1,4 @@
-"""Stable features and global registration of two sessions (seed 000 Sec. III-D).
+"""Stable features and global registration of two sessions (Lobefaro et al. 2025, Sec. III-D).
 
 *Stable features*: the reference map's points in a band along the world up axis (plant bases, pots, pipes), which
 the paper assumes do not move between sessions; the odometry of the later session registers against them
@@ -12,10 +12,10 @@ left out of the feature matching: they all look alike. The answer is refused wit
 
 * too few points (``min_points`` voxels per cloud);
 * too little overlap (``min_fitness``), overall and *off the dominant plane*: a floor aligns whatever stands on
-  it, so two unrelated patches of clutter reach a fitness of ~0.6 on the floor alone;
+  it, so two unrelated patches of clutter reach a high fitness on the floor alone;
 * too large residuals (``max_rmse_m``);
 * too few feature matches agree with the result (``min_support``): a chance alignment of unrelated clouds keeps
-  0-2 of them, a true one a dozen or more;
+  almost none of them, a true one many;
 * an *ambiguous* scene (``max_ambiguity``): a RANSAC on the matches the chosen solution leaves unexplained, or a
   restart with another seed, finds a different transform that fits almost as well. Crop rows repeat every plant
   spacing, so this is the expected failure, not an exotic one.
@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 
 def stable_mask(points_world: np.ndarray, up_axis: int = 2, min_m: float = 0.0, max_m: float = 1.2) -> np.ndarray:
     """Boolean mask of the points whose coordinate along ``up_axis`` lies in [min_m, max_m] (inclusive, as the
-    reference's ``Threshold``)."""
+    authors' code's ``Threshold``)."""
     pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
     if up_axis not in (0, 1, 2):
         raise AlignmentError(f"stable features: up_axis must be 0, 1 or 2, got {up_axis!r}")
@@ -182,55 +182,36 @@ def dominant_plane(points: np.ndarray, dist: float, seed: int, iterations: int =
 # --------------------------------------------------------------------------------------------- registration
 
 
-def global_register(source_points: np.ndarray, target_points: np.ndarray, voxel_size_m: float = 0.02,
-                    max_iterations: int = 100000, confidence: float = 0.999, min_fitness: float = 0.3,
-                    max_rmse_m: float = 0.02, seed: int = 0, *, max_ambiguity: float = 0.8,
-                    min_points: int = 500, restarts: int = 2, min_support: int = 6) -> GlobalRegistrationResult:
-    """Register ``source_points`` (N,3) to ``target_points`` (M,3) without an initial guess.
+def _finite_voxels(points: np.ndarray, v: float) -> np.ndarray:
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    return voxelize(pts, v) if len(pts) else pts
 
-    Returns ``T_target_from_source`` with the refined fitness and inlier RMSE; raises
-    :class:`~fruittrack.errors.AlignmentError` when the result is not trustworthy (see the module docstring).
-    ``max_ambiguity``: refuse when an alternative solution (at least 3 voxels or 3 degrees away; from a RANSAC on
-    the matches the chosen solution leaves unexplained, and from ``restarts`` RANSACs with other seeds) reaches this
-    fraction of the chosen solution's fitness. ``min_points``: voxels needed in each cloud. ``min_support``: FPFH
-    matches that must agree with the result (a true alignment of the same place has a few dozen; a chance alignment
-    of unrelated clouds 0-2).
-    """
-    if not (np.isfinite(voxel_size_m) and voxel_size_m > 0):
-        raise AlignmentError(f"global registration: voxel size must be positive, got {voxel_size_m!r}")
-    src_in = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
-    tgt_in = np.asarray(target_points, dtype=np.float64).reshape(-1, 3)
-    src_in = src_in[np.isfinite(src_in).all(axis=1)]
-    tgt_in = tgt_in[np.isfinite(tgt_in).all(axis=1)]
-    v = float(voxel_size_m)
-    src = voxelize(src_in, v) if len(src_in) else src_in
-    tgt = voxelize(tgt_in, v) if len(tgt_in) else tgt_in
-    if len(src) < min_points or len(tgt) < min_points:
-        raise AlignmentError(f"global registration: too few points after {v:.3f} m voxels (source {len(src)}, "
-                             f"target {len(tgt)}; need {min_points} each): not enough overlap to align the sessions")
-    dist = 1.5 * v
-    src_pcd, fs, _ = _features(src, v)
-    tgt_pcd, ft, tgt_n = _features(tgt, v)
-    # a dominant plane (the floor) has the same features everywhere: match only the points off it
-    src_plane, tgt_plane = dominant_plane(src, dist, seed), dominant_plane(tgt, dist, seed)
-    src_sel = np.arange(len(src)) if src_plane is None else \
-        np.flatnonzero(np.abs(src @ src_plane[:3] - src_plane[3]) >= 2 * dist)
-    tgt_sel = np.arange(len(tgt)) if tgt_plane is None else \
-        np.flatnonzero(np.abs(tgt @ tgt_plane[:3] - tgt_plane[3]) >= 2 * dist)
+
+def _off_plane(points: np.ndarray, plane: np.ndarray | None, dist: float) -> np.ndarray:
+    """Indices of the points at least ``dist`` from ``plane`` (all of them without a plane)."""
+    if plane is None:
+        return np.arange(len(points))
+    return np.flatnonzero(np.abs(points @ plane[:3] - plane[3]) >= dist)
+
+
+def _feature_matches(src: np.ndarray, tgt: np.ndarray, fs: np.ndarray, ft: np.ndarray,
+                     src_plane: np.ndarray | None, tgt_plane: np.ndarray | None, dist: float) -> np.ndarray:
+    """(m,2) mutual FPFH matches (source, target) among the points off each cloud's dominant plane (the floor has
+    the same features everywhere); among all points when too few are left."""
+    src_sel, tgt_sel = _off_plane(src, src_plane, 2 * dist), _off_plane(tgt, tgt_plane, 2 * dist)
     if len(src_sel) < 3 or len(tgt_sel) < 3:
         src_sel, tgt_sel = np.arange(len(src)), np.arange(len(tgt))
     corr = _mutual_matches(fs[src_sel], ft[tgt_sel])
-    corr = np.stack([src_sel[corr[:, 0]], tgt_sel[corr[:, 1]]], axis=1).astype(np.int32)
-    T1 = _ransac(src_pcd, tgt_pcd, corr, dist, max_iterations, confidence, seed)
-    if T1 is None:
-        raise AlignmentError(f"global registration: RANSAC found no consistent transform among {len(corr)} "
-                             "feature matches: the point clouds do not seem to show the same place")
-    tree = cKDTree(tgt)
-    ransac_fit = _refine(src, tgt, tgt_n, tree, T1, dist, iterations=0)[1]
-    T, fit, rmse, n_in = _refine(src, tgt, tgt_n, tree, T1, dist)
-    # ambiguity: alternative solutions, from a RANSAC on the matches the chosen one does not explain and from
-    # restarts with other seeds; one that is far from the chosen transform but fits nearly as well means the data do
-    # not determine the answer (a repetitive row, unrelated clouds, too little structure)
+    return np.stack([src_sel[corr[:, 0]], tgt_sel[corr[:, 1]]], axis=1).astype(np.int32)
+
+
+def _resolve_alternatives(src, tgt, tgt_n, tree, corr, src_pcd, tgt_pcd, T, fit, rmse, n_in, v, dist,
+                          max_iterations, confidence, seed, restarts):
+    """Alternative solutions, from a RANSAC on the matches the chosen one does not explain and from ``restarts``
+    RANSACs with other seeds: a better one replaces the chosen one; the best fit of one far from the chosen transform
+    (3 voxels or 3 degrees), relative to the chosen fit, is the ambiguity (the data do not determine the answer: a
+    repetitive row, unrelated clouds, too little structure). Returns T, fit, rmse, n_in, ambiguity."""
     P = src[corr[:, 0]] @ T[:3, :3].T + T[:3, 3]
     unexplained = np.linalg.norm(P - tgt[corr[:, 1]], axis=1) > 3.0 * v
     alternatives = []
@@ -249,26 +230,31 @@ def global_register(source_points: np.ndarray, target_points: np.ndarray, voxel_
             _, _, rmse, n_in = _refine(src, tgt, tgt_n, tree, T, dist, iterations=0)
         if (dt > 3.0 * v or dr > 3.0) and fit > 0:
             ambiguity = max(ambiguity, fit2 / fit)
-    # a dominant plane (the floor) aligns whatever stands on it: judge the overlap on the points off that plane
-    structure_fit = fit
-    plane = tgt_plane
-    if plane is not None:
-        P = src @ T[:3, :3].T + T[:3, 3]
-        off_src = np.abs(P @ plane[:3] - plane[3]) >= dist
-        off_tgt = np.abs(tgt @ plane[:3] - plane[3]) >= dist
-        if off_src.sum() >= 3 and off_tgt.sum() >= 3:
-            d_off, _ = cKDTree(tgt[off_tgt]).query(P[off_src], k=1, distance_upper_bound=dist)
-            structure_fit = float(np.isfinite(d_off).mean())
-        else:
-            structure_fit = 0.0
-    P = src[corr[:, 0]] @ T[:3, :3].T + T[:3, 3]
-    support = int((np.linalg.norm(P - tgt[corr[:, 1]], axis=1) < dist).sum())
-    res = GlobalRegistrationResult(T, fit, rmse, True, n_in, ransac_fit, ambiguity, structure_fit, support)
-    log.info("global registration: fitness %.3f (off the dominant plane %.3f, RANSAC %.3f), RMSE %.4f m, "
-             "%d inliers, ambiguity %.2f, %d of %d feature matches agree", fit, structure_fit, ransac_fit, rmse, n_in,
-             ambiguity, support, len(corr))
+    return T, fit, rmse, n_in, ambiguity
+
+
+def _structure_fitness(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, plane: np.ndarray | None, fit: float,
+                       dist: float) -> float:
+    """The fitness of the source points off the target's dominant plane (the floor aligns whatever stands on it);
+    ``fit`` without a plane."""
+    if plane is None:
+        return fit
+    P = src @ T[:3, :3].T + T[:3, 3]
+    off_src = np.abs(P @ plane[:3] - plane[3]) >= dist
+    off_tgt = np.abs(tgt @ plane[:3] - plane[3]) >= dist
+    if off_src.sum() >= 3 and off_tgt.sum() >= 3:
+        d_off, _ = cKDTree(tgt[off_tgt]).query(P[off_src], k=1, distance_upper_bound=dist)
+        return float(np.isfinite(d_off).mean())
+    return 0.0
+
+
+def _check_trust(res: GlobalRegistrationResult, n_matches: int, dist: float, min_support: int, min_fitness: float,
+                 max_rmse_m: float, max_ambiguity: float) -> None:
+    """Raise :class:`AlignmentError` when the result is not trustworthy (the module docstring's list)."""
+    support, fit, structure_fit, rmse, ambiguity = (res.feature_support, res.fitness, res.structure_fitness,
+                                                     res.rmse_m, res.ambiguity)
     if support < min_support:
-        raise AlignmentError(f"global registration refused: only {support} of {len(corr)} feature matches agree "
+        raise AlignmentError(f"global registration refused: only {support} of {n_matches} feature matches agree "
                              f"with the result (need {min_support}): the clouds do not seem to show the same place")
     if fit < min_fitness:
         raise AlignmentError(f"global registration refused: fitness {fit:.3f} below {min_fitness} (only "
@@ -285,4 +271,53 @@ def global_register(source_points: np.ndarray, target_points: np.ndarray, voxel_
         raise AlignmentError(f"global registration refused: ambiguous, an alternative transform fits "
                              f"{100 * ambiguity:.0f}% as well (a repetitive scene, e.g. one plant spacing along the "
                              "row, or unrelated clouds); keep the same-start assumption or map more frames")
+
+
+def global_register(source_points: np.ndarray, target_points: np.ndarray, voxel_size_m: float = 0.02,
+                    max_iterations: int = 100000, confidence: float = 0.999, min_fitness: float = 0.3,
+                    max_rmse_m: float = 0.02, seed: int = 0, *, max_ambiguity: float = 0.8,
+                    min_points: int = 500, restarts: int = 2, min_support: int = 6) -> GlobalRegistrationResult:
+    """Register ``source_points`` (N,3) to ``target_points`` (M,3) without an initial guess.
+
+    Returns ``T_target_from_source`` with the refined fitness and inlier RMSE; raises
+    :class:`~fruittrack.errors.AlignmentError` when the result is not trustworthy (see the module docstring).
+    ``max_ambiguity``: refuse when an alternative solution (at least 3 voxels or 3 degrees away; from a RANSAC on
+    the matches the chosen solution leaves unexplained, and from ``restarts`` RANSACs with other seeds) reaches this
+    fraction of the chosen solution's fitness. ``min_points``: voxels needed in each cloud. ``min_support``: FPFH
+    matches that must agree with the result (a true alignment of the same place has many; a chance alignment of
+    unrelated clouds almost none).
+
+    Steps: voxelise -> FPFH features -> mutual matches off the dominant plane -> RANSAC -> ICP refinement ->
+    alternatives (ambiguity) -> overlap off the plane and feature support -> checks.
+    """
+    if not (np.isfinite(voxel_size_m) and voxel_size_m > 0):
+        raise AlignmentError(f"global registration: voxel size must be positive, got {voxel_size_m!r}")
+    v = float(voxel_size_m)
+    src, tgt = _finite_voxels(source_points, v), _finite_voxels(target_points, v)
+    if len(src) < min_points or len(tgt) < min_points:
+        raise AlignmentError(f"global registration: too few points after {v:.3f} m voxels (source {len(src)}, "
+                             f"target {len(tgt)}; need {min_points} each): not enough overlap to align the sessions")
+    dist = 1.5 * v
+    src_pcd, fs, _ = _features(src, v)
+    tgt_pcd, ft, tgt_n = _features(tgt, v)
+    src_plane, tgt_plane = dominant_plane(src, dist, seed), dominant_plane(tgt, dist, seed)
+    corr = _feature_matches(src, tgt, fs, ft, src_plane, tgt_plane, dist)
+    T1 = _ransac(src_pcd, tgt_pcd, corr, dist, max_iterations, confidence, seed)
+    if T1 is None:
+        raise AlignmentError(f"global registration: RANSAC found no consistent transform among {len(corr)} "
+                             "feature matches: the point clouds do not seem to show the same place")
+    tree = cKDTree(tgt)
+    ransac_fit = _refine(src, tgt, tgt_n, tree, T1, dist, iterations=0)[1]
+    T, fit, rmse, n_in = _refine(src, tgt, tgt_n, tree, T1, dist)
+    T, fit, rmse, n_in, ambiguity = _resolve_alternatives(src, tgt, tgt_n, tree, corr, src_pcd, tgt_pcd, T, fit,
+                                                          rmse, n_in, v, dist, max_iterations, confidence, seed,
+                                                          restarts)
+    structure_fit = _structure_fitness(src, tgt, T, tgt_plane, fit, dist)
+    P = src[corr[:, 0]] @ T[:3, :3].T + T[:3, 3]
+    support = int((np.linalg.norm(P - tgt[corr[:, 1]], axis=1) < dist).sum())
+    res = GlobalRegistrationResult(T, fit, rmse, True, n_in, ransac_fit, ambiguity, structure_fit, support)
+    log.info("global registration: fitness %.3f (off the dominant plane %.3f, RANSAC %.3f), RMSE %.4f m, "
+             "%d inliers, ambiguity %.2f, %d of %d feature matches agree", fit, structure_fit, ransac_fit, rmse, n_in,
+             ambiguity, support, len(corr))
+    _check_trust(res, len(corr), dist, min_support, min_fitness, max_rmse_m, max_ambiguity)
     return res
