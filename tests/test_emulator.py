@@ -55,7 +55,7 @@ def test_precision_recall_at_defaults(sim_pair):
     tp, fp, gt = _score(seq, emu, frames, e.min_visible_px)
     recall, precision = tp / gt, tp / (tp + fp)
     assert gt > 200
-    assert abs(recall - e.recall) < 0.06  # seed 000 Table III: recall ~0.5
+    assert abs(recall - e.recall) < 0.06  # Lobefaro et al. 2025, Table III: recall ~0.5
     # False positives are Poisson(false_positives_per_frame) blobs: precision follows from the fruits per frame.
     expected = tp / (tp + e.false_positives_per_frame * len(frames))
     assert abs(precision - expected) < 0.04

@@ -163,7 +163,7 @@ def test_onnx_segmenter_end_to_end_on_orchard_and_simulated(sim_pair, tmp_path, 
     assert main(["-q", "map", str(DATA / "grap_orchard" / "t121804"), "--out", str(out), "--model", str(MODEL),
                  "--set", "dataset.depth_min_m=0.3", "--set", "dataset.depth_max_m=3.0"]) == 0
     fruits = read_map_output(out).fruits
-    # the model finds most of the 26 annotated apples and more unannotated ones (DATA.md)
+    # the model finds most of the 26 annotated apples, and apples the annotation left out
     votes, _ = id_votes(DATA / "grap_orchard" / "t121804", out, 0.3, 3.0)
     apples = [g for g in votes if g not in (18, 19)]
     assert len(apples) >= 20 and len(fruits) >= len(apples)

@@ -275,14 +275,14 @@ def test_displacement_regimes(sim_pair_clean, tmp_path):
 
     easy = _displacements(*sim_pair_clean)
     assert len(easy) > 50
-    assert 0.025 < easy.mean() < 0.035  # default 0.03 (seed 000 Table V: 2.95 +- 2.77 cm)
+    assert 0.025 < easy.mean() < 0.035  # default 0.03 (Lobefaro et al. 2025, Table V: 2.95 +- 2.77 cm)
     assert 0.5 * easy.mean() < easy.std() < 1.1 * easy.mean()
     cfg = Config()
     cfg.simulation.row_length_m = 3.0
     paths = simulate(tmp_path / "hard", cfg, sessions=2, seed=5, frames=1, regime="hard", contact_sheet=False)
     hard = _displacements(*paths)
     assert len(hard) > 100
-    assert 0.15 < hard.mean() < 0.19  # seed 000 Table V row 4: 17.64 +- 13.47 cm
+    assert 0.15 < hard.mean() < 0.19  # Lobefaro et al. 2025, Table V row 4: 17.64 +- 13.47 cm
     assert load_config(paths[0].parent / "config.yaml").simulation.displacement_m == pytest.approx(0.17)
     paths = simulate(tmp_path / "easy", cfg, sessions=2, seed=5, frames=1, regime="easy", contact_sheet=False)
     assert 0.025 < _displacements(*paths).mean() < 0.035

@@ -187,7 +187,7 @@ def config_cmd(cfg) -> None:
 @click.option("--frames", type=click.IntRange(min=1), default=None,
               help="Frames per session (default: the whole row at simulation.speed_mps).")
 @click.option("--regime", type=click.Choice(["easy", "hard"]), default=None,
-              help="Displacement preset between sessions: easy ~3 cm, hard ~17 cm (seed 000 Table V).")
+              help="Displacement preset between sessions: easy ~3 cm, hard ~17 cm (Lobefaro et al. 2025, Table V).")
 @click.option("--scene", type=click.Choice(["default", "random", "independent", "far_wall", "no_back_row",
                                             "other_row"]), default="default", show_default=True,
               help="Scene variant; random draws leaves, rows, floor, pipes, spacing, camera, speed, fps and start "
@@ -313,7 +313,7 @@ def export_cmd(seq: Path, out: Path, overwrite: bool, cfg) -> None:
 def track_video_cmd(seq: Path, out: Path, det_path, model, boxes, method, params, scale_from, overwrite: bool,
                     cfg) -> None:
     """Fruit tracks, camera poses and 3D fruit landmarks from colour frames SEQ (folder with rgb/ and params.yaml,
-    or a video file) and per-frame boxes (Santos 2025)."""
+    or a video file) and per-frame boxes (the CoTracker fruit-tracking paper)."""
     from .errors import ConfigError
     from .monocular.pipeline import run_track_video
 
@@ -359,7 +359,7 @@ def track_video_cmd(seq: Path, out: Path, det_path, model, boxes, method, params
 @click.option("--overwrite", is_flag=True, help="Replace the eval folder if it exists.")
 @config_options
 def eval_cmd(gt: Path, pred: Path, ref_gt, ref_pred, out, overwrite: bool, cfg) -> None:
-    """Evaluate a run against ground truth with the metrics of seed 000 and of MOT benchmarks."""
+    """Evaluate a run against ground truth with the metrics of Lobefaro et al. 2025 and of MOT benchmarks."""
     from .evaluation import run_eval
     from .safety import check_output_location
 

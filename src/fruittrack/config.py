@@ -2,8 +2,8 @@
 
 Defaults live here, in code, with units in the names. A YAML file overrides them (``--config FILE``) and
 ``--set section.key=value`` flags override the file. Only factories read this object: components take plain typed
-arguments. Where a default comes from seed 000 or its reference code it says so; see docs in README for how a user
-should set the thresholds that matter.
+arguments. Where a default comes from Lobefaro et al. 2025 or the authors' code it says so; see docs in README for
+how a user should set the thresholds that matter.
 """
 
 from __future__ import annotations
@@ -57,10 +57,10 @@ NonNegInt = Annotated[int, Range(0, None)]  # >= 0
 
 @dataclass
 class DatasetConfig:
-    # Sec. III-A/B: only the current row is of interest; the reference config keeps depth in (0.4, 1.0) m.
+    # Sec. III-A/B: only the current row is of interest; the authors' code's config keeps depth in (0.4, 1.0) m.
     depth_min_m: NonNeg = 0.4
     depth_max_m: Pos = 1.0
-    # Every 8th pixel row and column, as the reference's paper config (config/default.yaml, image_stride 8).
+    # Every 8th pixel row and column, as the authors' code's paper config (config/default.yaml, image_stride 8).
     image_stride: PosInt = 8
     # Move the stride grid's origin every frame (R2 sequence over the stride cell; geometry.stride_offset). Off
     # (the authors' fixed grid): since each voxel keeps a random point, not the first in pixel order, the fixed grid
@@ -72,8 +72,9 @@ class DatasetConfig:
     depth_scale: Optional[Pos] = None
     # -1: all frames.
     max_frames: Annotated[int, Range(-1, None)] = -1
-    # Synthetic depth corruption for robustness studies (seed 000 Table VI): Gaussian noise, then a fraction of
-    # pixels set invalid; noisy values are clipped to [0, max depth] as in the reference. Seeded by ``seed``.
+    # Synthetic depth corruption for robustness studies (Lobefaro et al. 2025, Table VI): Gaussian noise, then a
+    # fraction of pixels set invalid; noisy values are clipped to [0, max depth] as in the authors' code. Seeded by
+    # ``seed``.
     noise_sigma_m: NonNeg = 0.0
     noise_invalid_fraction: Annotated[float, Range(0, 1, hi_open=True)] = 0.0
     # Frames read and segmented ahead in a background thread while the current one is registered and mapped
@@ -86,7 +87,7 @@ class OnnxConfig:
     """Ultralytics YOLO segmentation/detection model exported to ONNX (see docs/onnx.md)."""
 
     model_path: Optional[str] = None
-    # A detection needs score > conf_threshold. The reference code hard-codes 0.5; Ultralytics' predict default is
+    # A detection needs score > conf_threshold. The authors' code hard-codes 0.5; Ultralytics' predict default is
     # 0.25 (more, less certain fruits). On the orchard frame 0.5 finds 25 of the 26 annotated apples, 0.25 all 26.
     conf_threshold: Fraction = 0.5
     # NMS: a box overlapping a higher-scoring box of the same class by IoU > this is dropped (Ultralytics: 0.7).
@@ -94,16 +95,16 @@ class OnnxConfig:
     max_det: PosInt = 300
     # onnxruntime intra-op threads (0: all cores).
     threads: NonNegInt = 2
-    # Class names to keep; empty keeps every class (the reference keeps every detection).
+    # Class names to keep; empty keeps every class (the authors' code keeps every detection).
     classes: list = field(default_factory=list)
-    # polygon: Ultralytics' masks.xy polygons filled at the image resolution (what the reference code uses);
+    # polygon: Ultralytics' masks.xy polygons filled at the image resolution (what the authors' code uses);
     # input: its mask bitmaps (masks.data) resized to the image; native: its retina_masks=True path.
     mask_mode: Literal["polygon", "input", "native"] = "polygon"
 
 
 @dataclass
 class EmulatorConfig:
-    """Ground truth degraded to a YOLO-like detector (seed 000 Table III: precision ~0.9, recall ~0.5)."""
+    """Ground truth degraded to a YOLO-like detector (Lobefaro et al. 2025, Table III: precision ~0.9, recall ~0.5)."""
 
     recall: Fraction = 0.5
     # ~0.8 blobs per frame gives precision ~0.9 on the simulated rows (about 15 detectable fruits per frame)
@@ -171,18 +172,18 @@ class OdometryConfig:
     # counterpart would lock in the start offset.
     depth_max_m: Pos = 2.0
     # Pixel stride of the points the ICP registers (at least dataset.image_stride; a denser map stride keeps this
-    # one for the ICP). The ICP thins the frame to 1-3 cm voxels anyway: at 8 (the reference's paper setting) a 1 cm
+    # one for the ICP). The ICP thins the frame to 1-3 cm voxels anyway: at 8 (the authors' paper setting) a 1 cm
     # voxel still gets a pixel up to ~0.8 m, and denser pixels cost time without improving the pose.
     image_stride: PosInt = 8
-    # None: the reference's rule on the ICP's depth range, voxel_size = depth_max / 100 (0.02 m at 2 m), frame
-    # downsampling 1.5 voxels (the reference at depth_max 1.0 m: 0.01 / 0.015).
+    # None: the authors' code's rule on the ICP's depth range, voxel_size = depth_max / 100 (0.02 m at 2 m), frame
+    # downsampling 1.5 voxels (the authors' code at depth_max 1.0 m: 0.01 / 0.015).
     voxel_size_m: Optional[Pos] = None
     frame_voxel_size_m: Optional[Pos] = None
     max_points_per_voxel: PosInt = 5
-    # Reference: local_map_size = 3 * depth_max.
+    # The authors' code: local_map_size = 3 * depth_max.
     local_map_radius_m: Pos = 3.0
     # KISS-ICP adaptive threshold sigma (correspondences up to 3 sigma, robust kernel of scale sigma). The
-    # reference's values (initial 2.0 m, min_motion 0.01 m) are LiDAR-scale: at glasshouse speed almost no model
+    # authors' code's values (initial 2.0 m, min_motion 0.01 m) are LiDAR-scale: at glasshouse speed almost no model
     # error exceeds 1 cm, so sigma stays ~2 m and nothing is ever rejected. Scaled to a 1 m depth range instead (the
     # initial value is the uncertainty of the first guesses: the first motion, the start offset of a later session):
     initial_threshold_m: Pos = 0.05
@@ -223,19 +224,20 @@ class OdometryConfig:
 
 @dataclass
 class TrackingConfig:
-    # centers3d: 3D nearest neighbour (seed 000); centers2d / iou: the paper's 2D baselines (Table III).
+    # centers3d: 3D nearest neighbour (Lobefaro et al. 2025); centers2d / iou: the paper's 2D baselines (Table III).
     method: Literal["centers3d", "centers2d", "iou"] = "centers3d"
-    # Reference: instance_centers_th = 0.005 m^2 on squared distance, i.e. 0.0707 m.
+    # The authors' code: instance_centers_th = 0.005 m^2 on squared distance, i.e. 0.0707 m.
     gate_m: Pos = 0.0707
     # surface: the box-centre pixel's 3D point, as the paper (it lies on the fruit's visible skin); center: that
     # point pushed one estimated radius further along the viewing ray, i.e. the fruit's centre for a round fruit,
     # which does not depend on where the fruit was seen from.
     centroid: Literal["surface", "center"] = "center"
-    # overwrite: the stored centroid is replaced by the newest (Sec. III-B, Fig. 3); cma: running mean (seed 002 Eq. 7).
+    # overwrite: the stored centroid is replaced by the newest (Sec. III-B, Fig. 3); cma: running mean (Lee et al.,
+    # Eq. 7).
     update: Literal["overwrite", "cma"] = "overwrite"
-    # Reference centers2d: squared pixel distance <= 300.
+    # The authors' code, centers2d: squared pixel distance <= 300.
     gate_px: Pos = 17.32
-    # Reference IoU method: box IoU >= 0.1.
+    # The authors' code, IoU method: box IoU >= 0.1.
     min_iou: Annotated[float, Range(0, 1, lo_open=True)] = 0.1
     # After the session, join tracks of one fruit seen in two stretches (centroids within gate_m, never seen in
     # the same frame), e.g. when it was hidden by a leaf and its centroid moved more than the gate meanwhile.
@@ -244,14 +246,14 @@ class TrackingConfig:
 
 @dataclass
 class MappingConfig:
-    # Voxel edge of the labelled map (reference: depth_max / 100).
+    # Voxel edge of the labelled map (the authors' code: depth_max / 100).
     voxel_size_m: Pos = 0.01
 
 
 @dataclass
 class AlignmentConfig:
     # Stable features (Sec. III-D): reference-map points in this band along the world up axis (plant bases, pots,
-    # pipes). The reference code uses z in [0.0, 1.2] m.
+    # pipes). The authors' code uses z in [0.0, 1.2] m.
     stable_min_m: float = 0.0
     stable_max_m: float = 1.2
     up_axis: Annotated[int, Range(0, 2)] = 2
@@ -303,7 +305,7 @@ class AlignmentConfig:
 
 @dataclass
 class AssociationConfig:
-    # Reference: instance_centers_th + 0.05 = 0.055 m^2 on squared distance, i.e. 0.2345 m.
+    # The authors' code: instance_centers_th + 0.05 = 0.055 m^2 on squared distance, i.e. 0.2345 m.
     ref_gate_m: Pos = 0.2345
     # hungarian: one-to-one assignment of whole tracks at the end of the session; greedy: the paper's per-frame rule.
     final_assignment: Literal["hungarian", "greedy"] = "hungarian"
@@ -339,9 +341,9 @@ class AssociationConfig:
 
 @dataclass
 class EvaluationConfig:
-    # Seed 000 Sec. IV-B: predicted and ground-truth instances match when sphere IoU > 0.25.
+    # Lobefaro et al. 2025, Sec. IV-B: predicted and ground-truth instances match when sphere IoU > 0.25.
     sphere_iou_threshold: Annotated[float, Range(0, 1, hi_open=True)] = 0.25
-    # Seed 002: a fruit counts once it was observed N_min = 3 times.
+    # Lee et al.: a fruit counts once it was observed N_min = 3 times.
     min_observations: NonNegInt = 3
     # TrackEval CLEAR / Identity similarity threshold.
     mot_threshold: Annotated[float, Range(0, 1, lo_open=True)] = 0.5
@@ -349,13 +351,13 @@ class EvaluationConfig:
     # MotChallenge2DBox) or of the masks themselves ("mask").
     mot_similarity: Literal["box", "mask"] = "box"
     # A second prediction on a GT fruit already matched in the same frame: "fp" counts it as a false positive
-    # (an extra instance); "ignore" drops it silently, as the reference code does.
+    # (an extra instance); "ignore" drops it silently, as the authors' code does.
     duplicate_predictions: Literal["fp", "ignore"] = "fp"
     # Table I: move the predicted maps into the GT world frame by the first poses (gt_0 * pred_0^-1, the reference
     # session's for both maps of a pair) before matching spheres; needs gt_poses.txt. Off: compare maps as stored.
     align_maps_first_pose: bool = True
-    # KITTI-style RPE: segment lengths along the GT path (the reference uses 1, 5, 10, 20 m on 34 m rows) and the
-    # step between segment starts in frames (reference: 10). Lengths longer than the path are left out.
+    # KITTI-style RPE: segment lengths along the GT path (the authors' code uses 1, 5, 10, 20 m on 34 m rows) and the
+    # step between segment starts in frames (the authors' code: 10). Lengths longer than the path are left out.
     rpe_segment_lengths_m: Annotated[list, Range(0, None, lo_open=True)] = field(
         default_factory=lambda: [1.0, 2.0, 5.0, 10.0, 20.0])
     rpe_step_frames: PosInt = 10
@@ -375,7 +377,7 @@ class SimulationConfig:
     the row of plants standing at y = camera_distance_m (the robot's left side).
     """
 
-    # --- the row (seed 000 Sec. IV-A: sweet peppers in a glasshouse)
+    # --- the row (Lobefaro et al. 2025, Sec. IV-A: sweet peppers in a glasshouse)
     row_length_m: Pos = 4.0
     plant_spacing_m: Pos = 0.4
     fruits_per_plant: NonNeg = 8.0
@@ -422,7 +424,7 @@ class SimulationConfig:
     depth_min_range_m: NonNeg = 0.2
     depth_max_range_m: Pos = 6.0
     color_noise_std: NonNeg = 3.0
-    # --- between sessions: mean fruit displacement (seed 000 Table V: ~3-5 cm easy, ~17 cm for row 4)
+    # --- between sessions: mean fruit displacement (Lobefaro et al. 2025, Table V: ~3-5 cm easy, ~17 cm for row 4)
     displacement_m: NonNeg = 0.03
     harvest_fraction: Fraction = 0.15
     new_fraction: Fraction = 0.15
@@ -629,8 +631,8 @@ class MultipassConfig:
 
 @dataclass
 class MonocularConfig:
-    """``fruittrack track-video``: fruit tracks and 3D fruit positions from colour frames alone (Santos 2025,
-    multi-fruit tracking with CoTracker: point tracks in short windows drive both the MOT and the SfM)."""
+    """``fruittrack track-video``: fruit tracks and 3D fruit positions from colour frames alone (the
+    CoTracker fruit-tracking paper: point tracks in short windows drive both the MOT and the SfM)."""
 
     # sfm: the windowed point-track loop with structure from motion; iou / centers2d: the 2D baselines of
     # tracking.py on the same boxes (previous-frame matching), for comparison.

@@ -1,4 +1,5 @@
-"""Reading and writing the sequence layout of the seed 000 reference code (see DATA.md in the README).
+"""Reading and writing the sequence layout of the authors' code (Lobefaro et al. 2025; see the README's "Input: a
+sequence folder").
 
 A sequence folder holds ``rgb/``, ``depth/``, ``params.yaml`` and optionally ``poses.txt``, ``gt_poses.txt``,
 ``instances_masks/``, ``gt_map.ply`` + ``gt_labels.txt``. Frames are paired by identical file stem.
@@ -286,7 +287,7 @@ class Frame:
 
 
 class Sequence:
-    """A recorded session in the reference layout, read lazily frame by frame."""
+    """A recorded session in the authors' layout, read lazily frame by frame."""
 
     def __init__(self, root: str | Path, depth_scale: float | None = None, max_frames: int = -1):
         self.root = Path(root)

@@ -1,5 +1,6 @@
-"""Evaluation against ground truth: seed 000's Tables I, III, IV (and II's runtime), counting (seeds 002, 004),
-trajectory error, and HOTA/CLEAR/Identity as TrackEval computes them, with a MOTChallenge export.
+"""Evaluation against ground truth: the Tables I, III, IV (and II's runtime) of Lobefaro et al. 2025, counting
+(Lee et al.; the CoTracker fruit-tracking paper), trajectory error, and HOTA/CLEAR/Identity as TrackEval computes
+them, with a MOTChallenge export.
 
 Pure functions returning result dataclasses live in the submodules; :func:`run_eval` reads the folders, composes
 them and writes ``metrics.json``, ``metrics.md`` and ``mot/``.

@@ -1,12 +1,13 @@
-"""Fruit counting (seed 002 Sec. 6.2.1, seed 004 Table 2): predicted versus ground-truth number of fruits.
+"""Fruit counting (Lee et al., Sec. 6.2.1; the CoTracker fruit-tracking paper, Table 2): predicted versus
+ground-truth number of fruits.
 
 GT count: distinct GT ids in the evaluated masks (the fruits the camera saw), or, without masks, the rows of
 ``gt_fruits.csv`` with status ``present`` or ``new`` (harvested fruits are gone). Predicted count: rows of the run's
-``fruits.csv``, and the confirmed count with at least ``N_min`` observations (seed 002: N_min = 3), or the distinct
-predicted ids in the masks when there is no fruits.csv. The relative error is signed, (pred - gt) / gt, as seed
-004's "Error" column.
+``fruits.csv``, and the confirmed count with at least ``N_min`` observations (Lee et al.: N_min = 3), or the distinct
+predicted ids in the masks when there is no fruits.csv. The relative error is signed, (pred - gt) / gt, as the
+"Error" column of the CoTracker fruit-tracking paper.
 
-With masks, the track-level breakdown of seed 002's error analysis: each predicted id votes for the GT it was matched
+With masks, the track-level breakdown of Lee et al.'s error analysis: each predicted id votes for the GT it was matched
 to in most frames; ``missed_fruits`` are GT fruits no predicted id votes for, ``duplicate_tracks`` the extra ids
 voting for an already claimed fruit (double counts), ``spurious_tracks`` ids never matched to a fruit. Then
 ``pred ids in masks = gt_count - missed + duplicates + spurious``.

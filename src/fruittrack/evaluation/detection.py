@@ -1,15 +1,16 @@
-"""Seed 000 Table III (per-frame detection, intra-session association) and Table IV (inter-session association).
+"""Lobefaro et al. 2025, Table III (per-frame detection, intra-session association) and Table IV (inter-session
+association).
 
-Matching a frame (:func:`match_frame`), as the reference's ``run_semantic_evaluation``:
+Matching a frame (:func:`match_frame`), as the authors' code's ``run_semantic_evaluation``:
 
 1. every predicted instance is given the GT instance it overlaps most, by pixels;
 2. a prediction whose pixels on background are at least its overlap with that GT lies mostly on background and is a
-   false positive (ties go to background, as the reference's argmax over ``gt*1000+pred`` does). This holds for the
-   inter-session evaluation too: the reference's inter code drops the background guard and counts such a prediction
-   as a TP, a defect not copied here;
+   false positive (ties go to background, as the authors' code's argmax over ``gt*1000+pred`` does). This holds for
+   the inter-session evaluation too: the authors' inter-session code drops the background guard and counts such a
+   prediction as a TP, a defect not copied here;
 3. per GT only the best-overlapping prediction is kept (ties: the lower predicted id). Further predictions on that
    GT are *duplicates*: with ``duplicates="fp"`` (default) they count as false positives, as extra instances that
-   are not in the ground truth; ``"ignore"`` drops them silently like the reference code. A duplicate is not
+   are not in the ground truth; ``"ignore"`` drops them silently like the authors' code. A duplicate is not
    re-assigned to its second-best GT (neither is it in the reference);
 4. TP = matched GT instances, FN = GT instances of the frame - TP.
 
@@ -142,7 +143,7 @@ def evaluate_detection(matches: Sequence[FrameMatch]) -> DetectionResult:
 class AssociationResult:
     """Table III "Association": per matched detection of a GT fruit matched before (in any earlier frame, so a fruit
     re-seen after a gap counts), TP when its predicted id equals the id last predicted for that fruit, else FN.
-    FP is zero by definition (seed 000 Sec. IV-D); F1 = 2TP/(2TP+FN)."""
+    FP is zero by definition (Lobefaro et al. 2025, Sec. IV-D); F1 = 2TP/(2TP+FN)."""
 
     tp: int
     fn: int
@@ -174,7 +175,8 @@ def evaluate_intra_association(matches: Sequence[FrameMatch]) -> AssociationResu
 
 
 def gt_to_pred_mapping(matches: Sequence[FrameMatch]) -> dict[int, int]:
-    """GT id -> the predicted id matched to it in most frames (ties: the lowest id); the reference's gt_mapping.json.
+    """GT id -> the predicted id matched to it in most frames (ties: the lowest id); the authors' code's
+    gt_mapping.json.
 
     The mode is taken over the frame matches of :func:`match_frame` (one vote per frame), not over raw pixels.
     """

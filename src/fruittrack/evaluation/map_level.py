@@ -1,9 +1,9 @@
-"""Seed 000 Table I: fruit matching between two sessions judged on the 3D maps.
+"""Lobefaro et al. 2025, Table I: fruit matching between two sessions judged on the 3D maps.
 
 Each instance of a map (label != 0) becomes a sphere: centre = mean of its points, radius = largest distance of a
 point from the centre. For every GT sphere the predicted sphere of highest analytic sphere-sphere IoU (lens volume)
 is taken; IoU > threshold (0.25, Sec. IV-B) makes ``pred2gt[pred] = gt``. When two GT spheres pick the same
-prediction the one of higher IoU keeps it (the reference overwrites with whichever GT comes last). This is done for
+prediction the one of higher IoU keeps it (the authors' code overwrites with whichever GT comes last). This is done for
 the current and for the reference map, then each current (pred, gt) pair is classified:
 
 =====================================  ============================
@@ -17,7 +17,7 @@ pred in ref, gt not in ref              FP
 ("in ref" = a key, respectively a value, of the reference's ``pred2gt``.)
 
 Accuracy follows the paper's Eq. (1), ``(TP + TN) / (TP + FP + FN)`` with TP = TPM and FP = FP + WPM (a wrong match
-is a false association). The reference code divides by the number of pairs instead; that figure is reported as
+is a false association). The authors' code divides by the number of pairs instead; that figure is reported as
 ``accuracy_total``. Eq. (1) is not bounded by 1 (many TN, few errors). Precision = TPM/(TPM+FP+WPM),
 recall = TPM/(TPM+FN), F1 their harmonic mean.
 """
@@ -123,7 +123,7 @@ class MapAssociationResult:
 
     @property
     def accuracy_total(self) -> Optional[float]:
-        """The reference code's accuracy: (TPM+TN)/all pairs."""
+        """The authors' code's accuracy: (TPM+TN)/all pairs."""
         return (self.tpm + self.tn) / self.total if self.total else None
 
     @property

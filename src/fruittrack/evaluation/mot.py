@@ -1,5 +1,5 @@
 """HOTA, CLEAR-MOT and Identity metrics on per-frame instances, computed as TrackEval 1.3.0 computes them
-(``trackeval/metrics/{hota,clear,identity}.py``; formats_and_metrics.md Sec. 2), plus the MOTChallenge export and a
+(``trackeval/metrics/{hota,clear,identity}.py``), plus the MOTChallenge export and a
 runner of TrackEval itself on the exported files.
 
 The implementation is our own numpy/scipy code but follows TrackEval step by step, including its order of

@@ -1,4 +1,5 @@
-"""The evaluation report: a terminal table laid out like seed 000's tables, a markdown version, and metrics.json.
+"""The evaluation report: a terminal table laid out like the tables of Lobefaro et al. 2025, a markdown version,
+and metrics.json.
 
 Ratios are stored as fractions in metrics.json and printed in percent in the tables; undefined ratios are ``null``
 in JSON and a dash in the tables.

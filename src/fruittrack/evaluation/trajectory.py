@@ -1,4 +1,4 @@
-"""Trajectory error against ``gt_poses.txt`` (both world_from_base, one pose per frame), as the reference's console
+"""Trajectory error against ``gt_poses.txt`` (both world_from_base, one pose per frame), as the authors' code's console
 metrics (evo-like definitions):
 
 - ATE: RMSE of the position error after the rigid Umeyama alignment, no scale, of the predicted positions onto the

@@ -1,4 +1,4 @@
-"""MOTChallenge text files (formats_and_metrics: ``frame, id, bb_left, bb_top, bb_width, bb_height, conf, x, y,
+"""MOTChallenge text files (``frame, id, bb_left, bb_top, bb_width, bb_height, conf, x, y,
 z``; 1-based frames and pixels) and the colour-only input of ``track-video``.
 
 Boxes inside fruittrack are ``xyxy`` in 0-based pixels with x2/y2 exclusive (segmentation.base); a MOTChallenge

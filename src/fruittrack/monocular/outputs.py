@@ -56,7 +56,7 @@ def fruits_csv(fruits: list, stems: list) -> str:
 
 def write_landmarks_ply(path: Path, points: np.ndarray, colors: np.ndarray, ids: np.ndarray) -> None:
     """Binary little-endian PLY: ``float x y z``, ``uchar red green blue``, ``int instance_id`` (the fruit id, 0 for
-    generic points): the layout of map.ply, readable by Open3D's tensor API and plyfile (formats_and_metrics 3)."""
+    generic points): the layout of map.ply, readable by Open3D's tensor API and plyfile."""
     from ..errors import OutputError
 
     if ids.size and (ids.max() > np.iinfo(np.int32).max or ids.min() < np.iinfo(np.int32).min):

@@ -1,5 +1,5 @@
 """``run_track_video``: colour frames + per-frame boxes -> fruit tracks, camera poses and 3D fruit landmarks
-(Santos 2025), written atomically into one output folder."""
+(the CoTracker fruit-tracking paper), written atomically into one output folder."""
 
 from __future__ import annotations
 

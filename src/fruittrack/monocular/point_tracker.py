@@ -1,10 +1,10 @@
 """Point trackers behind one interface: a window of T grey frames, queries ``(t, x, y)``, tracks out.
 
-The interface is CoTracker's (Karaev et al. 2024) as used for fruit tracking by Santos 2025 (Multi-fruit
-tracking and 3-D structure recovery via CoTracker, Sec. 2.3): the tracker receives the T
-frames of a short window and an ``(N,3)`` query array of rows ``(t, x, y)`` (a point seen at ``(x, y)`` in window
-frame ``t``) and returns the ``(T,N,2)`` positions of every point in every window frame with a ``(T,N)`` visibility
-flag. A learned tracker exported to ONNX fits the same two calls (``set_window``, ``track``).
+The interface is CoTracker's (Karaev et al. 2024) as used for fruit tracking by the CoTracker fruit-tracking paper
+(Multi-fruit tracking and 3-D structure recovery via CoTracker, Sec. 2.3): the tracker receives the T frames of a
+short window and an ``(N,3)`` query array of rows ``(t, x, y)`` (a point seen at ``(x, y)`` in window frame ``t``)
+and returns the ``(T,N,2)`` positions of every point in every window frame with a ``(T,N)`` visibility flag. A
+learned tracker exported to ONNX fits the same two calls (``set_window``, ``track``).
 
 The default, :class:`LucasKanadeTracker`, is OpenCV's pyramidal Lucas-Kanade flow (Bouguet 2001) chained frame to
 frame from each query's frame forward to the window's end and backward to its start. A step is accepted only when

@@ -1,6 +1,6 @@
 """Structure from motion for a calibrated monocular camera: two-view initialisation, resection (PnP),
-triangulation and bundle adjustment (Santos 2025, Sec. 2.5.1, 2.6 and 2.7; Hartley and
-Zisserman 2004, chapters 9-12 and 18).
+triangulation and bundle adjustment (the CoTracker fruit-tracking paper, Sec. 2.5.1, 2.6 and
+2.7; Hartley and Zisserman 2004, chapters 9-12 and 18).
 
 Poses are ``T_cam_from_world (4,4)``; points ``X_world (N,3)``; pixels ``(N,2)``; ``K (3,3)`` the pinhole matrix.
 The world frame is the camera frame of the initialisation's first frame and the scale is the length of the

@@ -1,6 +1,7 @@
 """``emulator`` segmenter: ground-truth instance masks degraded into YOLO-like detections.
 
-What it emulates (seed 000 Table III: the authors' YOLO detects sweet peppers with precision ~0.9 and recall ~0.5):
+What it emulates (Lobefaro et al. 2025, Table III: the authors' YOLO detects sweet peppers with precision ~0.9 and
+recall ~0.5):
 
 * misses: each fruit with at least ``min_visible_px`` visible pixels is detected with probability ``recall``
   (fruits below ``min_visible_px`` are never detected). A real detector misses a fruit for several frames in a row

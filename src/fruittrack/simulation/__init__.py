@@ -37,7 +37,8 @@ log = logging.getLogger(__name__)
 
 __all__ = ["simulate", "REGIMES", "SCENES"]
 
-# Mean fruit displacement between sessions (seed 000 Table V: 2.95, 4.44, 4.88 cm on row 3; 17.64 cm on row 4).
+# Mean fruit displacement between sessions (Lobefaro et al. 2025, Table V: 2.95, 4.44, 4.88 cm on row 3; 17.64 cm on
+# row 4).
 REGIMES = {"easy": 0.03, "hard": 0.17}
 DEPTH_SCALE = 1000.0
 # Named scenes of ``simulate(scene=...)`` (see simulation/variants.py; kept here so that the CLI imports no numpy).

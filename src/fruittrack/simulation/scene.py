@@ -11,10 +11,11 @@ the second row at y = second_row_distance_m; the robot drives along +x at y = 0 
 *camera frame*: the optical frame (x right, y down, z forward). ``base_from_camera`` puts the camera at
 camera_height_m, looking along base +y, pitched by camera_pitch_deg (negative: down).
 
-A session's *world frame* is its first base frame (DATA.md), so its gt_poses start at identity;
+A session's *world frame* is its first base frame (as in the authors' data), so its gt_poses start at identity;
 ``gt_T_scene_from_world.txt`` maps it to the common scene frame.
 
-What stays and what changes between sessions (seed 000 Sec. III-D: plant bases are the stable features):
+What stays and what changes between sessions (Lobefaro et al. 2025, Sec. III-D: plant bases are the stable
+features):
 floor, heating pipes, pots and stems never move; leaves are perturbed, some removed and some added
 (``leaf_redraw_fraction``, ``leaf_motion_scale``); fruits grow, move, ripen, some are harvested (never seen again)
 and new ones appear (ids above all previous ones). ``later_sessions_other_row`` breaks this on purpose.
@@ -202,7 +203,8 @@ def _leaf(cfg: SimulationConfig, plant: Plant, z: float, az: float, rng: np.rand
 
 
 def _gamma_displacements(rng: np.random.Generator, n: int, mean: float, shape: float = 1.7) -> np.ndarray:
-    """Magnitudes with mean ``mean`` and std ~0.77 mean (seed 000 Table V: 2.95 +- 2.77, 17.64 +- 13.47 cm)."""
+    """Magnitudes with mean ``mean`` and std ~0.77 mean (Lobefaro et al. 2025, Table V: 2.95 +- 2.77,
+    17.64 +- 13.47 cm)."""
     if mean <= 0:
         return np.zeros(n)
     return rng.gamma(shape, mean / shape, size=n)
