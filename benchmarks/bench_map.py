@@ -2,14 +2,14 @@
 
     .venv/bin/python benchmarks/bench_map.py [--frames 300] [--stride 8 4 2] [--onnx MODEL.onnx]
 
-Two settings: fruittrack's defaults, and the reference's paper settings (ICP on the 0.4-1.0 m fruit gate with its
-1 cm / 1.5 cm voxels and a fixed pixel grid: what the reference's 17 ms/frame on this kind of machine was measured
+Two settings: fruittrack's defaults, and the authors' paper settings (ICP on the 0.4-1.0 m fruit gate with its
+1 cm / 1.5 cm voxels and a fixed pixel grid: what the authors' code's 17 ms/frame on this kind of machine was measured
 with). Each runs twice:
 
 * with the prefetch thread (the default): wall-clock ms/frame and frames/s over the whole frame loop, reading and
   segmentation overlapped with the rest;
 * without it (``dataset.prefetch_frames=0``): the per-stage times of one thread with nothing running beside it.
-  "Without segmentation" is points + odometry + tracking + mapping of this run, the part the reference's C++ core
+  "Without segmentation" is points + odometry + tracking + mapping of this run, the part the authors' C++ core
   covers (no image I/O, no segmentation, no PNG writing).
 
 With --onnx the ONNX model's stage is included (any YOLO-seg export: its time does not depend on what it detects).
