@@ -14,11 +14,6 @@ from .errors import FruittrackError
 log = logging.getLogger("fruittrack")
 
 
-class Context:
-    def __init__(self, debug: bool):
-        self.debug = debug
-
-
 _BARS: list = []  # open progress bars: cleared before a log record or an error line is written
 
 
@@ -153,7 +148,6 @@ def progress(desc: str, quiet: bool = False):
 def cli(ctx: click.Context, verbose: int, quiet: int, debug: bool) -> None:
     """fruittrack: consistent 3D fruit instance maps from RGB-D sessions of crop rows, across sessions."""
     _setup_logging(verbose + (1 if debug else 0), quiet)
-    ctx.obj = Context(debug)
     ctx.meta["quiet"] = quiet > 0
 
 

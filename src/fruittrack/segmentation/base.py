@@ -71,11 +71,6 @@ def boxes_from_windows(windows: list) -> np.ndarray:
     return boxes
 
 
-def boxes_from_masks(masks: np.ndarray) -> np.ndarray:
-    """Tight boxes ``xyxy`` (x2, y2 exclusive) of binary masks (N,H,W)."""
-    return boxes_from_windows(mask_windows(masks))
-
-
 def detections_from_label_image(labels: np.ndarray, min_pixels: int = 1) -> tuple[Detections, np.ndarray]:
     """Instance-id image (H,W) -> Detections (score 1) and the ids of each detection, in increasing order.
 
