@@ -1,5 +1,9 @@
-"""Shared fixtures: small simulated two-session rows, rendered once per test run (shared by the xdist workers), and
-the order and grouping that ``scripts/test.sh`` (``--dist loadgroup``) schedules the tests in."""
+"""Shared fixtures: small simulated two-session rows, rendered once per test run (shared by the xdist workers), the
+folder of the real data and models some tests read, and the order and grouping that ``scripts/test.sh``
+(``--dist loadgroup``) schedules the tests in.
+
+Markers: ``slow`` marks the end-to-end runs (a pipeline over simulated or real sessions, or anything taking more than
+~20 s); ``pytest -m "not slow"`` runs the fast rest. CI (``scripts/test.sh``) runs everything."""
 
 from __future__ import annotations
 
@@ -11,6 +15,25 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+
+# Real data and models (not in the repository): ../shared next to the project folder, or $FRUITTRACK_SHARED. Tests
+# that read them skip, naming the missing path, when they are absent.
+SHARED = Path(os.environ.get("FRUITTRACK_SHARED") or Path(__file__).resolve().parents[2] / "shared")
+DATA = SHARED / "data"
+MODELS = SHARED / "models"
+
+
+def absent_reason(*paths: Path) -> str:
+    """The skip reason naming the missing shared paths."""
+    missing = [str(p) for p in paths if not Path(p).exists()]
+    return (f"shared test data absent: {', '.join(missing)} (set FRUITTRACK_SHARED to the folder holding data/ and "
+            "models/)")
+
+
+def needs_shared(*paths: Path):
+    """Skip the test unless every path (under SHARED) exists."""
+    return pytest.mark.skipif(not all(Path(p).exists() for p in paths), reason=absent_reason(*paths))
+
 
 SIM_ROW_LENGTH_M = 2.0
 SIM_FRAMES = 100

@@ -11,8 +11,8 @@ from fruittrack.geometry import invert
 from fruittrack.io import Sequence, read_label_png
 from fruittrack.outputs import read_map_output
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-DATA = SHARED / "data"
+from conftest import DATA, SHARED  # noqa: F401 - the one definition of the shared data folder
+
 NO_MOT = "simulation.mot_files=false"  # simulated rows for tests that do not read the MOTChallenge files
 
 

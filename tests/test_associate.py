@@ -14,6 +14,7 @@ from fruittrack.config import load_config
 from fruittrack.outputs import read_map_output
 from fruittrack.pipeline import run_associate, run_map
 
+from conftest import needs_shared
 from helpers import DATA, NO_MOT, ate_in_reference_frame, association_scores, id_votes, majority
 
 
@@ -99,7 +100,7 @@ def test_reference_far_points_anchor_the_later_session(sim_pair, ref_map, associ
     assert ate_in_reference_frame(sim_pair[0], sim_pair[1], tmp_path / "a") < 0.03
 
 
-@pytest.mark.skipif(not (DATA / "tum_fr1_xyz").is_dir(), reason="../shared/data/tum_fr1_xyz is absent")
+@needs_shared(DATA / "tum_fr1_xyz")
 def test_unrelated_sequence_is_refused(ref_map, tmp_path, capsys):
     out = tmp_path / "nope"
     code = main(["-q", "associate", str(ref_map), str(DATA / "tum_fr1_xyz"), "--out", str(out),
@@ -109,7 +110,7 @@ def test_unrelated_sequence_is_refused(ref_map, tmp_path, capsys):
     assert not out.exists()
 
 
-@pytest.mark.skipif(not (DATA / "grap_orchard").is_dir(), reason="../shared/data/grap_orchard is absent")
+@needs_shared(DATA / "grap_orchard")
 def test_real_orchard_hour_later_keeps_all_ids(tmp_path):
     sets = ["dataset.depth_min_m=0.3", "dataset.depth_max_m=3.0",
             # camera frame = base frame here (y down): every point is a stable feature of the static scene

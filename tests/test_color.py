@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import csv
 import types
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from conftest import DATA, needs_shared
 
 from fruittrack.config import ColorConfig, SegmentationConfig
 from fruittrack.errors import ConfigError
@@ -16,8 +16,7 @@ from fruittrack.io import Frame
 from fruittrack.segmentation import make_segmenter
 from fruittrack.segmentation.color import ColorSegmenter
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-ORCHARD = SHARED / "data" / "grap_orchard" / "t121804"
+ORCHARD = DATA / "grap_orchard" / "t121804"
 
 RED, ORANGE, YELLOW, CRIMSON = (200, 30, 30), (230, 120, 20), (220, 200, 30), (200, 30, 90)
 LEAF, UNRIPE, WHITE = (40, 120, 40), (120, 200, 60), (240, 240, 240)
@@ -141,7 +140,7 @@ def test_factory_builds_the_color_segmenter(tmp_path):
     assert seg.hue_wrap_min_deg == cfg.color.hue_wrap_min_deg
 
 
-@pytest.mark.skipif(not ORCHARD.is_dir(), reason=f"real data not available: {ORCHARD} is absent")
+@needs_shared(ORCHARD)
 def test_orchard_frame_recall():
     """Real red apples: at least 80% of the 26 annotated apples get a box with IoU >= 0.5 (measured: 23 of 26)."""
     from fruittrack.io import read_rgb

@@ -16,7 +16,7 @@ from fruittrack.dataloaders import SequenceReader, guess_format, open_sequence
 from fruittrack.dataloaders.check import check_path, check_sequence
 from fruittrack.io import read_image, write_png
 
-from conftest import small_sim_config
+from conftest import absent_reason, needs_shared, small_sim_config
 from helpers import DATA
 
 N_FRAMES = 8
@@ -83,7 +83,7 @@ def _associate_py(first: dict, second: dict, offset: float, max_difference: floa
     return matches
 
 
-@pytest.mark.skipif(not (DATA / "tum_fr1_xyz_native").is_dir(), reason="../shared/data/tum_fr1_xyz_native is absent")
+@needs_shared(DATA / "tum_fr1_xyz_native")
 def test_tum_native_pairs_as_associate_py():
     from fruittrack.dataloaders.tum import associate, read_tum_list
 
@@ -98,8 +98,7 @@ def test_tum_native_pairs_as_associate_py():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not (DATA / "tum_fr1_xyz_native").is_dir() or not (DATA / "tum_fr1_xyz").is_dir(),
-                    reason="../shared/data/tum_fr1_xyz(_native) is absent")
+@needs_shared(DATA / "tum_fr1_xyz_native", DATA / "tum_fr1_xyz")
 def test_tum_native_maps_like_converted_folder(tmp_path):
     """The converted copy paired each colour frame, in order, with the nearest free depth frame (the default)."""
     native = open_sequence(DATA / "tum_fr1_xyz_native")
@@ -275,7 +274,7 @@ def test_check_given_poses_missing(sim_seq, tmp_path):
 def test_check_passes_shared_data(name, caplog):
     path = DATA / name
     if not path.is_dir():
-        pytest.skip(f"../shared/data/{name} is absent")
+        pytest.skip(absent_reason(path))
     rep = check_path(path, Config())
     assert rep.ok, rep.to_text()
     if name.startswith("grap_orchard"):  # the default gate holds little of this data: say so, with a gate

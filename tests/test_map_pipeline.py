@@ -15,6 +15,7 @@ from fruittrack.io import Sequence
 from fruittrack.outputs import read_map_output
 from fruittrack.pipeline import run_map
 
+from conftest import MODELS, needs_shared
 from helpers import DATA, id_votes
 
 
@@ -138,7 +139,7 @@ def test_no_fruit_gives_valid_empty_map(sim_pair, tmp_path, caplog):
     assert len(m.fruits) == 0 and (m.labels == 0).all() and len(m.points) > 100
 
 
-@pytest.mark.skipif(not (DATA / "grap_orchard").is_dir(), reason="../shared/data/grap_orchard is absent")
+@needs_shared(DATA / "grap_orchard")
 def test_real_orchard_frame_fruits_and_ball_sizes(tmp_path):
     out = tmp_path / "orchard"
     # Azure Kinect 1.0-2.0 m from the trees: the glasshouse gate (0.4-1.0 m) does not fit, so widen it.
@@ -153,11 +154,10 @@ def test_real_orchard_frame_fruits_and_ball_sizes(tmp_path):
     assert abs(ball120 - 0.120) < 0.15 * 0.120, ball120
 
 
-MODEL = DATA.parent / "models" / "apple_yolov8n_seg.onnx"
+MODEL = MODELS / "apple_yolov8n_seg.onnx"
 
 
-@pytest.mark.skipif(not MODEL.is_file() or not (DATA / "grap_orchard").is_dir(),
-                    reason="../shared/models/apple_yolov8n_seg.onnx or ../shared/data/grap_orchard is absent")
+@needs_shared(MODEL, DATA / "grap_orchard")
 def test_onnx_segmenter_end_to_end_on_orchard_and_simulated(sim_pair, tmp_path, capsys):
     out = tmp_path / "onnx_orchard"
     assert main(["-q", "map", str(DATA / "grap_orchard" / "t121804"), "--out", str(out), "--model", str(MODEL),

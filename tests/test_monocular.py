@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import DATA, absent_reason
 
 from fruittrack.evaluation.trajectory import align_sim3
 from fruittrack.monocular import sfm
@@ -14,7 +14,6 @@ from fruittrack.monocular.mot_io import format_mot, read_mot
 from fruittrack.monocular.point_tracker import LucasKanadeTracker
 
 K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
 def _scene(n_cams=12, n_pts=150, seed=0):
@@ -175,9 +174,9 @@ def test_track_video_on_a_colour_only_copy_of_tum_fr1_xyz(tmp_path):
 
     from fruittrack.cli import main
 
-    src = SHARED / "data" / "tum_fr1_xyz"
+    src = DATA / "tum_fr1_xyz"
     if not (src / "rgb").is_dir():
-        pytest.skip(f"real data not available: {src}")
+        pytest.skip(absent_reason(src / "rgb"))
     seq = tmp_path / "tum_rgb_only"
     shutil.copytree(src / "rgb", seq / "rgb")
     for name in ("params.yaml", "gt_poses.txt"):

@@ -1,5 +1,5 @@
 """Frame-to-local-map ICP odometry (Sec. III-A): synthetic accuracy, robustness, determinism, and the real TUM and
-slambook sequences (skipped when /work/shared/data is absent)."""
+slambook sequences (skipped when the shared data are absent; see tests/conftest.py)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import DATA, needs_shared
 from helpers import NO_MOT
 
 from fruittrack.config import Config
@@ -16,7 +17,6 @@ from fruittrack.geometry import depth_to_points, in_view, invert, make_T, stride
 from fruittrack.odometry import (FeatureMotion, Odometry, OdometryView, VoxelStore, icp_depth_range_m,
                                  make_feature_motion, make_odometry, rotation_angle, voxel_downsample_indices)
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 TUM = DATA / "tum_fr1_xyz"
 SLAMBOOK = DATA / "slambook_rgbd"
 
@@ -407,7 +407,7 @@ def _real_run(root: Path, stride: int, odo: Odometry, features: FeatureMotion | 
 TUM_SETTINGS = dict(voxel_size_m=0.02, frame_voxel_size_m=0.03, local_map_radius_m=8.0, max_range_m=4.0)
 
 
-@pytest.mark.skipif(not TUM.is_dir(), reason=f"real data not available ({TUM})")
+@needs_shared(TUM)
 def test_tum_fr1_xyz_relative_pose_error():
     """35 frames of TUM fr1/xyz against motion capture: measured RPE 4.7 mm / 0.40 deg per frame (RMS; median 2.7 mm
     / 0.32 deg) against 11.9 mm / 0.62 deg for a camera that stands still; end-point drift 27 mm over 0.39 m. The
@@ -424,7 +424,7 @@ def test_tum_fr1_xyz_relative_pose_error():
     assert err < 0.08 * dist  # 27 mm over 0.39 m measured
 
 
-@pytest.mark.skipif(not SLAMBOOK.is_dir(), reason=f"real data not available ({SLAMBOOK})")
+@needs_shared(SLAMBOOK)
 def test_slambook_large_motion_needs_the_feature_guess():
     """Five frames 0.2-0.7 m and up to 25 degrees apart. From the constant-velocity guess the ICP lands in wrong
     minima or is refused: relative errors as large as the motion (0.23-0.73 m measured). With the ORB + PnP guess

@@ -16,6 +16,7 @@ onnx = pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+from conftest import DATA, MODELS, needs_shared  # noqa: E402
 
 from fruittrack.config import OnnxConfig, SegmentationConfig  # noqa: E402
 from fruittrack.errors import ConfigError, InputError, ModelError  # noqa: E402
@@ -31,13 +32,10 @@ def YoloOnnxSegmenter(model_path, **settings):
         settings["classes"] = list(settings["classes"])
     return _YoloOnnxSegmenter(model_path, OnnxConfig(**settings))
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-MODEL = SHARED / "models" / "apple_yolov8n_seg.onnx"
-REFERENCE = SHARED / "models" / "apple_yolov8n_seg.reference_predictions.json"
-ORCHARD = SHARED / "data" / "grap_orchard"
-needs_shared = pytest.mark.skipif(not (MODEL.is_file() and REFERENCE.is_file() and ORCHARD.is_dir()),
-                                  reason=f"real model/data not available: {SHARED} (../shared relative to the "
-                                         "project root) is absent")
+MODEL = MODELS / "apple_yolov8n_seg.onnx"
+REFERENCE = MODELS / "apple_yolov8n_seg.reference_predictions.json"
+ORCHARD = DATA / "grap_orchard"
+needs_model_and_data = needs_shared(MODEL, REFERENCE, ORCHARD)
 
 
 # --------------------------------------------------------------------------------------------- tiny graphs
@@ -466,7 +464,7 @@ def apple_ultralytics_settings():
     return YoloOnnxSegmenter(MODEL, conf_threshold=0.25, iou_threshold=0.7)
 
 
-@needs_shared
+@needs_model_and_data
 @pytest.mark.parametrize("frame_index", [0, 1])
 def test_real_model_matches_ultralytics_reference(apple_ultralytics_settings, frame_index):
     from scipy.optimize import linear_sum_assignment
@@ -489,7 +487,7 @@ def test_real_model_matches_ultralytics_reference(apple_ultralytics_settings, fr
     assert np.abs(det.scores[c] - conf).max() < 0.002
 
 
-@needs_shared
+@needs_model_and_data
 def test_real_model_finds_annotated_apples_at_default_conf():
     """Default conf_threshold (0.5, the map pipeline's): >= 85% of the 26 annotated apples, box IoU >= 0.5."""
     from fruittrack.config import OnnxConfig

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import DATA, needs_shared
 
 from fruittrack.config import Config
 from fruittrack.evaluation.organs import adjusted_rand_index, instance_scores, link_accuracy
@@ -13,8 +13,7 @@ from fruittrack.organs.segmentation import (SegmentationParams, estimate_normals
                                             normal_angle_weights, radius_graph, segment)
 from fruittrack.organs.shape import douglas_peucker, dtw, normalised_dtw
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-TOMATO = SHARED / "data" / "plants_4d" / "tomato"
+TOMATO = DATA / "plants_4d" / "tomato"
 
 
 def _plane(n_side: int, origin, u, v, spacing: float) -> np.ndarray:
@@ -136,7 +135,7 @@ def test_cli_end_to_end_with_survey_positions(small_plants, tmp_path):
     assert main(["organs", str(tmp_path / "nope.ply"), "--out", str(tmp_path / "x")]) == 1
 
 
-@pytest.mark.skipif(not (TOMATO / "03-05.xyz").is_file(), reason=f"real tomato scans not available: {TOMATO}")
+@needs_shared(TOMATO / "03-05.xyz")
 def test_real_tomato_scan_subsampled(tmp_path):
     from fruittrack.organs import run_organs
     from fruittrack.organs.io import read_cloud
