@@ -3,7 +3,9 @@ folder of the real data and models some tests read, and the order and grouping t
 (``--dist loadgroup``) schedules the tests in.
 
 Markers: ``slow`` marks the end-to-end runs (a pipeline over simulated or real sessions, or anything taking more than
-~20 s); ``pytest -m "not slow"`` runs the fast rest. CI (``scripts/test.sh``) runs everything."""
+~20 s): by hand where a test runs one, and here for every test that uses the shared simulated rows (``sim_pair*``,
+built once in about a minute). ``pytest -m "not slow"`` runs the fast rest; CI (``scripts/test.sh``) runs
+everything."""
 
 from __future__ import annotations
 
@@ -159,10 +161,15 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "xdist_group(name): tests/conftest.py's work units (pytest-xdist)")
 
 
+SIM_FIXTURES = {"sim_pair", "sim_pair_clean", "sim_pair_map"}  # a test needing one of them is an end-to-end run
+
+
 def pytest_collection_modifyitems(config, items):
     rank = {u: i for i, u in enumerate(UNITS)}
     groups = {}
     for item in items:
+        if SIM_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
         nodeid = item.nodeid.split("[")[0]
         group = GROUPS.get(nodeid, item.nodeid.split("::")[0])
         groups[item.nodeid] = group

@@ -17,6 +17,8 @@ from fruittrack.pipeline import run_associate, run_map
 from conftest import needs_shared
 from helpers import DATA, NO_MOT, ate_in_reference_frame, association_scores, id_votes, majority
 
+pytestmark = pytest.mark.slow  # every test here maps and associates simulated or real sessions
+
 
 @pytest.fixture(scope="module")
 def ref_map(sim_pair_map):

@@ -23,6 +23,8 @@ from helpers import NO_MOT, ate_in_reference_frame, association_scores, id_votes
 # other aisle's reference (from a 6 frames/s reference the refusal takes the ambiguity branch, not the no-fit one).
 FPS = "simulation.fps=6"
 
+pytestmark = pytest.mark.slow  # every test here maps and associates simulated rows
+
 
 def test_bootstrap_search_recovers_large_start_offset(tmp_path):
     """A later session that starts half a metre and 10 degrees away: the bootstrap's search finds it, and the

@@ -139,6 +139,7 @@ def test_no_fruit_gives_valid_empty_map(sim_pair, tmp_path, caplog):
     assert len(m.fruits) == 0 and (m.labels == 0).all() and len(m.points) > 100
 
 
+@pytest.mark.slow
 @needs_shared(DATA / "grap_orchard")
 def test_real_orchard_frame_fruits_and_ball_sizes(tmp_path):
     out = tmp_path / "orchard"

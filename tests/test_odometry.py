@@ -301,6 +301,7 @@ def test_only_points_the_previous_frame_saw_are_registered(synthetic_frames):
     assert all(r.n_registered == r.n_points for r in [ref.register_frame(f) for f in fast[:3]])
 
 
+@pytest.mark.slow
 def test_fast_random_row_drifts_below_one_percent(tmp_path):
     """A random row driven at 0.36 m/s and 6 frames/s (6 cm per frame; ``--scene random --seed 7``): end-point drift
     below 1 % of the 3 m driven (issue 11). Registering the frame's new ground too gave 1.21 %."""

@@ -44,6 +44,7 @@ def _fruit_scene(vertices: np.ndarray, triangles: np.ndarray):
 # --------------------------------------------------------------------------------------------- layout, CLI
 
 
+@pytest.mark.slow
 def test_cli_writes_layout_deterministically(tmp_path, capsys):
     args = ["-q", "simulate", "--sessions", "2", "--seed", "0", "--frames", "6", "--set", "simulation.row_length_m=1.0"]
     assert main(args[:2] + [str(tmp_path / "a")] + args[2:]) == 0
