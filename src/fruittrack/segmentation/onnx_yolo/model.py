@@ -59,12 +59,24 @@ def parse_stride(raw: str | None) -> int:
         return 32
 
 
-def parse_names(raw: str | None) -> dict[int, str] | None:
+_NOT_A_LITERAL = object()
+
+
+def _literal(raw: str | None):
+    """The Python literal of a metadata string (None when absent, ``_NOT_A_LITERAL`` when it is not one)."""
     if raw is None:
         return None
     try:
-        value = ast.literal_eval(raw)
+        return ast.literal_eval(raw)
     except (ValueError, SyntaxError):
+        return _NOT_A_LITERAL
+
+
+def parse_names(raw: str | None) -> dict[int, str] | None:
+    if raw is None:
+        return None
+    value = _literal(raw)
+    if value is _NOT_A_LITERAL:
         log.warning("model metadata 'names' is not a Python literal (%.60s); using class indices", raw)
         return None
     if isinstance(value, (list, tuple)):
@@ -84,12 +96,7 @@ def parse_names(raw: str | None) -> dict[int, str] | None:
 
 
 def parse_imgsz(raw: str | None) -> tuple[int, int] | None:
-    if raw is None:
-        return None
-    try:
-        value = ast.literal_eval(raw)
-    except (ValueError, SyntaxError):
-        return None
+    value = _literal(raw)
     if isinstance(value, int):
         return value, value
     if isinstance(value, (list, tuple)) and len(value) in (1, 2) and all(isinstance(v, int) for v in value):
@@ -98,12 +105,7 @@ def parse_imgsz(raw: str | None) -> tuple[int, int] | None:
 
 
 def literal_bool(raw: str | None) -> bool | None:
-    if raw is None:
-        return None
-    try:
-        value = ast.literal_eval(raw)
-    except (ValueError, SyntaxError):
-        return None
+    value = _literal(raw)
     return value if isinstance(value, bool) else None
 
 
