@@ -157,19 +157,18 @@ class OdometryConfig:
     # "icp": frame-to-local-map ICP (Sec. III-A); "given": poses.txt of the sequence (mapping-only mode).
     mode: Literal["icp", "given"] = "icp"
     # point_to_point: the paper's / KISS-ICP's residual. point_to_plane (default): the same ICP with the residual
-    # along the map point's normal (map points without a planar neighbourhood keep point-to-point); on the simulated
-    # glasshouse row at stride 8 it cuts the drift from ~6 % to ~0.3-0.5 % of the distance (see odometry.py).
+    # along the map point's normal (map points without a planar neighbourhood keep point-to-point); it cuts the drift
+    # several-fold on the simulated glasshouse row (measured: docs/defaults.md).
     residual: Literal["point_to_plane", "point_to_point"] = "point_to_plane"
     # Depth range of the points the ICP of `map` uses: (dataset.depth_min_m, max(dataset.depth_max_m, this)). The
     # fruit gate (dataset.depth_max_m) keeps the current row's fruits; registration wants more: a heading error
     # shows as parallax between near and far structure, and within 0.4-1.0 m of a row the scene is nearly one
-    # surface, so a sideways translation and a small turn look alike. On the simulated 6 m rows (camera 0.6 m from
-    # the plants, the next row at 1.6 m) 1.0 m gives 1.8-2.2 % drift, 2.0 m 0.4-0.8 %. Set it to where the sensor
-    # still measures static structure (next row, floor, pipes) to ~1-2 cm; set it to dataset.depth_max_m for a
-    # close-up scene with nothing static behind it. What the ICP registers beyond the fruit gate is saved with the
-    # map (map.npz far_points): `associate` registers against it; on a reference without it (older outputs, or
-    # this set to the fruit gate) `associate` uses the fruit gate only, as current points without a reference
-    # counterpart would lock in the start offset.
+    # surface, so a sideways translation and a small turn look alike (2.0 m against 1.0 m on simulated rows:
+    # docs/defaults.md). Set it to where the sensor still measures static structure (next row, floor, pipes) to
+    # ~1-2 cm; set it to dataset.depth_max_m for a close-up scene with nothing static behind it. What the ICP
+    # registers beyond the fruit gate is saved with the map (map.npz far_points): `associate` registers against it;
+    # on a reference without it (older outputs, or this set to the fruit gate) `associate` uses the fruit gate only,
+    # as current points without a reference counterpart would lock in the start offset.
     depth_max_m: Pos = 2.0
     # Pixel stride of the points the ICP registers (at least dataset.image_stride; a denser map stride keeps this
     # one for the ICP). The ICP thins the frame to 1-3 cm voxels anyway: at 8 (the authors' paper setting) a 1 cm
@@ -204,9 +203,8 @@ class OdometryConfig:
     # light, stereo and ToF cameras lose precision with the square of the range; Kinect: ~1.5 mm at 1 m, 2.5 cm at
     # 4 m, Khoshelham and Elberink 2012); set the two from the sensor's datasheet (only their ratio matters). The
     # far points (the next row, a wall) carry the parallax that tells a turn from a sideways move, but their noise
-    # and sparse normals bias the turn when they weigh as much as the near ones: on random simulated rows with a
-    # next row within the ICP range the weights cut the worst drift from 4.9 % to 1.2 %, and on TUM fr1/xyz they
-    # lower the RPE (4.8 -> 4.1 mm). Off: every residual weighs the same (KISS-ICP, the authors' code).
+    # and sparse normals bias the turn when they weigh as much as the near ones (measured on random simulated rows
+    # and TUM fr1/xyz: docs/defaults.md). Off: every residual weighs the same (KISS-ICP, the authors' code).
     depth_weighting: bool = True
     depth_noise_base_m: NonNeg = 0.001
     depth_noise_quadratic_per_m: NonNeg = 0.0015
@@ -216,9 +214,8 @@ class OdometryConfig:
     min_eigen_ratio: Annotated[float, Range(0, 1, hi_open=True)] = 0.002
     # Register only the points the previous frame had in its image and depth range. The rest is ground the map
     # has not seen: its nearest map points lie on the map's border, behind it, and pull the estimate back along
-    # the motion, more so the more the camera moves per frame (random rows at 6 frames/s, 4-6 cm per frame:
-    # end-point drift 0.9-1.2 % -> 0.5-0.8 %). Everything is still integrated. Ignored while a reference map is
-    # registered against (it covers that ground too).
+    # the motion, more so the more the camera moves per frame (measured: docs/defaults.md). Everything is still
+    # integrated. Ignored while a reference map is registered against (it covers that ground too).
     seen_points_only: bool = True
 
 
@@ -313,11 +310,9 @@ class AssociationConfig:
     # Q3 + 3 IQR of the matched displacements (Tukey's far-out fence, about 4x the mean for gamma-like
     # displacements; Lobefaro et al. 2025, Table V: std ~ mean) are refused, so a young fruit that appeared near a
     # harvested green one (which the ripening order below cannot tell apart) does not inherit its id. It trades
-    # recall for precision, about evenly: on true fruit positions of 20 random rows at 3 cm mean displacement
-    # (benchmarks/association_ceiling.py) the worst precision goes from 93.6 to 95.6 % and the worst recall from
-    # 95.7 to 93.5 %; on a test row it cut a true pair that had moved 14.8 cm (fence 10.4 cm, 22 pairs). Off by
-    # default, as in the paper: real rows mix still and handled plants, whose far movers it would cut. At 17 cm
-    # mean the fence stays above ref_gate_m. Needs adaptive_min_pairs first pairs.
+    # recall for precision, about evenly (measured: docs/defaults.md), and can cut a true pair that moved more than
+    # the others. Off by default, as in the paper: real rows mix still and handled plants, whose far movers it would
+    # cut. At 17 cm mean the fence stays above ref_gate_m. Needs adaptive_min_pairs first pairs.
     adaptive_gate: bool = False
     adaptive_min_pairs: PosInt = 10
     # Fruits ripen (green -> yellow/orange -> red) and never turn back: a pair whose current colour is greener
@@ -327,9 +322,8 @@ class AssociationConfig:
     max_hue_regress_deg: Annotated[float, Range(0, 360)] = 30.0
     # Lowe's ratio test on the final pairs: a pair is kept only when its distance is below this times the distance
     # to the next candidate of either fruit; the others get new ids. 1 = off (the paper keeps every pair in the
-    # gate). Lower it when a wrong id costs more than a lost one (growth curves). On true fruit positions of 20
-    # random rows (benchmarks/association_ceiling.py), 0.5 takes the mean precision from 98.9 to 99.6 % at 3 cm
-    # mean displacement (recall 98.7 -> 87.4 %) and from 63.5 to 90.7 % at 17 cm (recall 56.6 -> 23.7 %).
+    # gate). Lower it when a wrong id costs more than a lost one (growth curves); what 0.5 trades is in
+    # docs/defaults.md.
     max_distance_ratio: Annotated[float, Range(0, 1, lo_open=True)] = 1.0
     # Between two visits a few days to weeks apart most fruits stay (the paper's rows: 80-90 %). When fewer than
     # this fraction of the fruits (of the smaller of the two sessions, each with at least min_fruits_to_judge)
@@ -678,8 +672,8 @@ class MonocularConfig:
     init_min_points: int = 30
     init_min_parallax_px: float = 30.0
     # Triangulate a landmark once its rays span this angle and its largest reprojection error is below this. Depth
-    # error per pixel of noise ~ 1 / (f * angle): at f ~ 600 px, 3 deg gives ~3 % (1 deg: ~10 %, which let the
-    # scale drift by 7 % over 0.5 m on a simulated row; 3 deg: 0.9 %).
+    # error per pixel of noise ~ 1 / (f * angle): at f ~ 600 px, 3 deg gives ~3 % (1 deg: ~10 %; the scale drift
+    # each gave on a simulated row: docs/defaults.md).
     min_triangulation_angle_deg: float = 3.0
     triangulation_max_error_px: float = 3.0
     # Bundle adjustment over the last ba_local_windows windows every ba_interval_windows windows (Sec. 2.7 optimises
