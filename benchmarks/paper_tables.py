@@ -43,7 +43,11 @@ from paper.runs import sim_spec, task_simulate, timed_worker  # noqa: E402
 from paper.settings import BASE, mode_settings  # noqa: E402
 
 
-def main() -> None:
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def parse_args():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="short rows, 1 seed: a smoke run of a few minutes")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per regime (full: 3, quick: 1)")
@@ -57,48 +61,44 @@ def main() -> None:
     ap.add_argument("--scaling-only", action="store_true",
                     help="only the memory-and-time-against-row-length runs; appended to results/scaling.json")
     ap.add_argument("--_timed", default=None, help=argparse.SUPPRESS)
-    args = ap.parse_args()
-    if args._timed is not None:
-        print(json.dumps(timed_worker(json.loads(args._timed))))
-        return
+    return ap.parse_args()
 
-    def log(msg):
-        print(msg, file=sys.stderr, flush=True)
 
-    if args.render is not None:  # re-render the markdown of a results .json (e.g. after a renderer change)
-        D = json.loads(Path(args.render).read_text())
-        R = {k: D[k] for k in ("info", "runs", "timing", "scaling")}
-        R["gt_displacement"] = D.get("gt_displacement") or {
-            r["regime"]: {"all": r["gt_m"]} for r in D["tables"]["table5"]}
-        T = aggregate(R)
-        C = checks(T)
-        md = render_markdown(R, T, C)
-        Path(args.render).with_suffix(".md").write_text(md)
-        D.update({"checks": C, "tables": T})
-        Path(args.render).write_text(json.dumps(D, indent=1, default=str) + "\n")
-        log(f"re-rendered {Path(args.render).with_suffix('.md')}")
-        return
-    lib = None if args.live_library else snapshot_library()
-    import fruittrack
+def rerender(path: Path) -> None:
+    """Re-render the markdown (and the tables) of a results .json, e.g. after a renderer change."""
+    D = json.loads(path.read_text())
+    R = {k: D[k] for k in ("info", "runs", "timing", "scaling")}
+    R["gt_displacement"] = D.get("gt_displacement") or {
+        r["regime"]: {"all": r["gt_m"]} for r in D["tables"]["table5"]}
+    T = aggregate(R)
+    C = checks(T)
+    md = render_markdown(R, T, C)
+    path.with_suffix(".md").write_text(md)
+    D.update({"checks": C, "tables": T})
+    path.write_text(json.dumps(D, indent=1, default=str) + "\n")
+    log(f"re-rendered {path.with_suffix('.md')}")
 
-    if args.scaling_only:
-        from common import record
 
-        S = mode_settings(args)
-        long_spec = sim_spec(None, 0, S["long_row_m"], 1, None)
-        task_simulate(long_spec)
-        runs_dir = BASE / "runs" / f"{S['mode']}_scaling"
-        runs_dir.mkdir(parents=True, exist_ok=True)
-        load = os.getloadavg()
-        scaling = scaling_phase(S, Path(long_spec["dir"]) / "session_0", runs_dir, log)
-        shutil.rmtree(runs_dir, ignore_errors=True)
-        md = "\n".join(render_scaling(scaling, S["long_row_m"]))
-        path = record("scaling", {"benchmark": "scaling", "mode": S["mode"], "load_average_start": load,
-                                  "src_hash": library_state()["src_hash"], "runs": scaling})
-        print(md + f"\nload average at the start {load[0]:.2f}; recorded in {path}")
-        return
+def scaling_only(args) -> None:
+    """Only the memory-and-time-against-row-length runs, appended to results/scaling.json."""
+    from common import record
 
-    log(f"fruittrack from {Path(fruittrack.__file__).parent}")
+    S = mode_settings(args)
+    long_spec = sim_spec(None, 0, S["long_row_m"], 1, None)
+    task_simulate(long_spec)
+    runs_dir = BASE / "runs" / f"{S['mode']}_scaling"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    load = os.getloadavg()
+    scaling = scaling_phase(S, Path(long_spec["dir"]) / "session_0", runs_dir, log)
+    shutil.rmtree(runs_dir, ignore_errors=True)
+    md = "\n".join(render_scaling(scaling, S["long_row_m"]))
+    path = record("scaling", {"benchmark": "scaling", "mode": S["mode"], "load_average_start": load,
+                              "src_hash": library_state()["src_hash"], "runs": scaling})
+    print(md + f"\nload average at the start {load[0]:.2f}; recorded in {path}")
+
+
+def full_run(args, lib: Path | None) -> None:
+    """Every phase, then results/paper_tables{,_quick}.md and .json."""
     R = run_all(args, log)
     R["info"]["library"] = {"snapshot": str(lib) if lib else None,
                             "working_tree_changed_during_run": R["info"].pop("library_changed_during_run")}
@@ -117,6 +117,24 @@ def main() -> None:
                                                      indent=1, default=str) + "\n")
     log(f"wrote {RESULTS / (name + '.md')} and .json in {R['info']['wall_s'] / 60:.1f} min")
     print(md)
+
+
+def main() -> None:
+    args = parse_args()
+    if args._timed is not None:  # the subprocess of one timed run (paper.runner.run_subprocess_worker)
+        print(json.dumps(timed_worker(json.loads(args._timed))))
+        return
+    if args.render is not None:
+        rerender(Path(args.render))
+        return
+    lib = None if args.live_library else snapshot_library()
+    import fruittrack
+
+    if args.scaling_only:
+        scaling_only(args)
+        return
+    log(f"fruittrack from {Path(fruittrack.__file__).parent}")
+    full_run(args, lib)
 
 
 if __name__ == "__main__":
