@@ -1,4 +1,4 @@
-"""Acceptance experiments of fruit counting over multi-pass drives (Lee et al. 2025): writes
+"""Acceptance experiments of fruit counting over multi-pass drives (Lee et al.): writes
 benchmarks/results/count.json and count.md.
 
 Drives (``fruittrack simulate-field``): out_and_back, both_sides, passes3, on one simulated row. Per drive:
@@ -30,7 +30,7 @@ from common import RESULTS, ROOT, WORK, machine, record  # noqa: E402
 
 DRIVES = ("out_and_back", "both_sides", "passes3")
 DRIFTS = (0.0, 0.05, 0.10)
-# Lee et al. 2025 Table 3 (YOLOv11s at conf 0.7): recall 0.986, precision ~0.980; ~15 detectable fruits per frame
+# Lee et al., Table 3 (YOLOv11s at conf 0.7): recall 0.986, precision ~0.980; ~15 detectable fruits per frame
 # in the simulated views (both rows) -> 0.3 false blobs per frame.
 LEE_EMULATOR = ["segmentation.emulator.recall=0.986", "segmentation.emulator.false_positives_per_frame=0.3",
                 "segmentation.emulator.miss_correlation_frames=2.5"]
@@ -232,7 +232,7 @@ def write_results(a, base: dict, rows: list, t0: float, partial: bool = False) -
     record("count", entry)
     md = ["# Counting over multi-pass drives (bench_count.py)", "",
           f"Machine: {machine()['cpu']} ({machine()['cores']} cores, shared). Row {a.row_length:g} m, images "
-          "320x240, 7.5 frames/s. Lee et al. 2025 (real pear orchard, 1891 fruits): count error +3.8 %, accuracy "
+          "320x240, 7.5 frames/s. Lee et al. (real pear orchard, 1891 fruits): count error +3.8 %, accuracy "
           "96.2 %, 14 misses, 86 false positives, 53 double counts (30 within d_th, 23 beyond), density MAE "
           "0.64 fruits/m^2.", "",
           "Methods: `count` = global database + duplicate merge (ours); `no_merge` = the same without the merge; "

@@ -416,7 +416,7 @@ def simulate_field_cmd(out: Path, drive: str, seed: int, drift_m, overwrite: boo
 @config_options
 def count_cmd(seq: Path, out: Path, input_kind: str, segmenter, model, poses, lidar_map, lidar_poses, pose_format,
               pose_times, calib, camera, image_times, boxes, per_pass: bool, overwrite: bool, cfg) -> None:
-    """Count the fruits of a (multi-pass) drive and map their density (Lee et al. 2025)."""
+    """Count the fruits of a (multi-pass) drive and map their density (Lee et al.)."""
     from .counting.run import LidarInputs, run_count
 
     _apply_shortcuts(cfg, segmenter, model, poses)
@@ -443,7 +443,7 @@ def count_cmd(seq: Path, out: Path, input_kind: str, segmenter, model, poses, li
 @click.option("--overwrite", is_flag=True, help="Replace the eval folder if it exists.")
 @config_options
 def eval_count_cmd(gt: Path, pred: Path, out, overwrite: bool, cfg) -> None:
-    """Counting metrics of Lee et al. 2025 (count error, misses, false positives, double counts by cause, density
+    """Counting metrics of Lee et al. (count error, misses, false positives, double counts by cause, density
     MAE per cell) of a count/map output against a simulate-field ground truth."""
     from .evaluation.counting import run_eval_count
 

@@ -519,7 +519,7 @@ class CheckConfig:
 
 @dataclass
 class CountingConfig:
-    """``fruittrack count``: fruit counting and density maps over multi-pass drives (Lee et al. 2025, Sec. 4).
+    """``fruittrack count``: fruit counting and density maps over multi-pass drives (Lee et al., Sec. 4).
 
     The association gate follows Lee et al.'s rule: d_th = 0.075 m for pears of 83.2-95.1 mm, i.e. just below the
     smallest fruit diameter, so two touching fruits never share an instance while a few centimetres of

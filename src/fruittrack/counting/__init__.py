@@ -1,4 +1,4 @@
-"""Fruit counting and density maps over multi-pass drives (Lee et al. 2025, Sec. 4-6).
+"""Fruit counting and density maps over multi-pass drives (Lee et al., Sec. 4-6).
 
 Stages, one module each:
 

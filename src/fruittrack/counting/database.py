@@ -1,4 +1,4 @@
-"""The fruit instance database (FI-DB) of Lee et al. 2025, Sec. 4.2-4.3, and the duplicate merge after the drive.
+"""The fruit instance database (FI-DB) of Lee et al., Sec. 4.2-4.3, and the duplicate merge after the drive.
 
 Per frame, every 3D observation p_new (world frame) is associated with the nearest instance of the database within
 the gate d_th (k-d tree search, Eq. 6); a matched instance's position is the cumulative moving average of its

@@ -1,4 +1,4 @@
-"""Fruit density grid in the map's ground plane (Lee et al. 2025, Sec. 5.3 and Fig. 11) and its writers.
+"""Fruit density grid in the map's ground plane (Lee et al., Sec. 5.3 and Fig. 11) and its writers.
 
 The ground plane is spanned by the two world axes other than ``up_axis``, taken in cyclic order (x, y for z up) so
 that the plane seen from above is right-handed. Cells of ``cell_size_m`` are anchored at the world origin (cell

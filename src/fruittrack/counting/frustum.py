@@ -1,4 +1,4 @@
-"""A detection box's 3D position from a global point-cloud map (Lee et al. 2025, Sec. 4.1).
+"""A detection box's 3D position from a global point-cloud map (Lee et al., Sec. 4.1).
 
 The map is projected into the image with the synchronised pose and the calibration; the points that project into
 the box form its frustum. Lee et al. keep the points projecting into the central 10 % of the box (here: the

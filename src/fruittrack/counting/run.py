@@ -1,7 +1,7 @@
 """``fruittrack count``: the confirmed fruit table, the total and the density grid of a (multi-pass) drive.
 
 Input A, an RGB-D sequence: the per-frame stages of ``map`` (segmenter, poses from ICP or ``poses.txt``, instance
-centroids in the world frame, :func:`fruittrack.pipeline.run_session`) feed the fruit database of Lee et al. 2025
+centroids in the world frame, :func:`fruittrack.pipeline.run_session`) feed the fruit database of Lee et al.
 instead of the frame-to-frame tracker. Input B, Lee et al.'s LiDAR path: a point-cloud map, LiDAR poses with
 timestamps, the camera-from-LiDAR calibration and per-image boxes (a box file, or any segmenter on the images);
 each box's position comes from the map (:mod:`.frustum`). Both end in the same database, confirmation, duplicate

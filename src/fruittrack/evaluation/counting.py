@@ -13,7 +13,7 @@ voting for an already claimed fruit (double counts), ``spurious_tracks`` ids nev
 ``pred ids in masks = gt_count - missed + duplicates + spurious``.
 
 Field counting (:func:`evaluate_field_count`, ``fruittrack eval-count``): the counted fruits of a multi-pass drive
-matched in 3D with the countable ground-truth fruits, with Lee et al. 2025's figures (count error and accuracy,
+matched in 3D with the countable ground-truth fruits, with Lee et al.'s figures (count error and accuracy,
 misses, false positives, double counts within / beyond d_th) and the density MAE per cell (their Fig. 11).
 """
 
@@ -136,13 +136,13 @@ def evaluate_counting(frames: Optional[Sequence[FrameInstances]] = None, matches
 
 
 # --------------------------------------------------------------------------------------------- field counting
-# Lee et al. 2025 Sec. 5.3 and 6.2: a run's counted fruits (fruits.csv of `count` or `map`) against the ground truth
+# Lee et al., Sec. 5.3 and 6.2: a run's counted fruits (fruits.csv of `count` or `map`) against the ground truth
 # of `simulate-field` (gt_counting.csv, gt_count.json), matched in 3D.
 
 
 @dataclass(frozen=True)
 class FieldCountResult:
-    """Counting figures of Lee et al. 2025 (Sec. 6.2.1) and the density MAE of Fig. 11.
+    """Counting figures of Lee et al. (Sec. 6.2.1) and the density MAE of Fig. 11.
 
     Matching: counted fruits and countable GT fruits are paired one-to-one within ``match_radius_m`` (Hungarian
     method, most pairs first, then least total distance); the rest of the counted fruits are paired the same way
