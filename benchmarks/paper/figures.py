@@ -1,5 +1,6 @@
-"""Lobefaro et al. 2025's figures, copied from its Tables I-VI, and the figures of the authors' code run on this kind
-of simulated data (the anchors). Measured on the authors' real glasshouse data (different from ours)."""
+"""The figures the results are compared with: ``PAPER``, copied from the Tables I-VI of Lobefaro et al. 2025 (measured
+on the authors' real glasshouse data, different from ours), and ``ANCHORS``, the authors' code run on this kind of
+simulated data on this kind of machine."""
 
 PAPER = {
     "table1": {  # Acc [%], F1 [%] of fruit matching on the 3D maps
