@@ -68,7 +68,7 @@ class DatasetConfig:
     # and with depth-weighted residuals on random simulated rows it drifted 1.2-3.3x more (benchmarks/results/
     # odometry_scenes.md).
     stride_jitter: bool = False
-    # None: take depth_scale from params.yaml, else 1000 (millimetres), as the reference.
+    # None: take depth_scale from params.yaml, else 1000 (millimetres), as the authors' code.
     depth_scale: Optional[Pos] = None
     # -1: all frames.
     max_frames: Annotated[int, Range(-1, None)] = -1

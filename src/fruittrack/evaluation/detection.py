@@ -11,7 +11,7 @@ Matching a frame (:func:`match_frame`), as the authors' code's ``run_semantic_ev
 3. per GT only the best-overlapping prediction is kept (ties: the lower predicted id). Further predictions on that
    GT are *duplicates*: with ``duplicates="fp"`` (default) they count as false positives, as extra instances that
    are not in the ground truth; ``"ignore"`` drops them silently like the authors' code. A duplicate is not
-   re-assigned to its second-best GT (neither is it in the reference);
+   re-assigned to its second-best GT (neither is it in the authors' code);
 4. TP = matched GT instances, FN = GT instances of the frame - TP.
 
 Ratios are ``None`` when undefined (0/0); the report prints them as a dash, as the paper does for a failure.
