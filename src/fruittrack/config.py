@@ -57,10 +57,10 @@ NonNegInt = Annotated[int, Range(0, None)]  # >= 0
 
 @dataclass
 class DatasetConfig:
-    # Sec. III-A/B: only the current row is of interest; the reference config keeps depth in (0.4, 1.0) m.
+    # Sec. III-A/B: only the current row is of interest; the authors' code's config keeps depth in (0.4, 1.0) m.
     depth_min_m: NonNeg = 0.4
     depth_max_m: Pos = 1.0
-    # Every 8th pixel row and column, as the reference's paper config (config/default.yaml, image_stride 8).
+    # Every 8th pixel row and column, as the authors' code's paper config (config/default.yaml, image_stride 8).
     image_stride: PosInt = 8
     # Move the stride grid's origin every frame (R2 sequence over the stride cell; geometry.stride_offset). Off
     # (the authors' fixed grid): since each voxel keeps a random point, not the first in pixel order, the fixed grid
@@ -68,7 +68,7 @@ class DatasetConfig:
     # and with depth-weighted residuals on random simulated rows it drifted 1.2-3.3x more (benchmarks/results/
     # odometry_scenes.md).
     stride_jitter: bool = False
-    # None: take depth_scale from params.yaml, else 1000 (millimetres), as the reference.
+    # None: take depth_scale from params.yaml, else 1000 (millimetres), as the authors' code.
     depth_scale: Optional[Pos] = None
     # -1: all frames.
     max_frames: Annotated[int, Range(-1, None)] = -1
@@ -87,7 +87,7 @@ class OnnxConfig:
     """Ultralytics YOLO segmentation/detection model exported to ONNX (see docs/onnx.md)."""
 
     model_path: Optional[str] = None
-    # A detection needs score > conf_threshold. The reference code hard-codes 0.5; Ultralytics' predict default is
+    # A detection needs score > conf_threshold. The authors' code hard-codes 0.5; Ultralytics' predict default is
     # 0.25 (more, less certain fruits). On the orchard frame 0.5 finds 25 of the 26 annotated apples, 0.25 all 26.
     conf_threshold: Fraction = 0.5
     # NMS: a box overlapping a higher-scoring box of the same class by IoU > this is dropped (Ultralytics: 0.7).
@@ -95,9 +95,9 @@ class OnnxConfig:
     max_det: PosInt = 300
     # onnxruntime intra-op threads (0: all cores).
     threads: NonNegInt = 2
-    # Class names to keep; empty keeps every class (the reference keeps every detection).
+    # Class names to keep; empty keeps every class (the authors' code keeps every detection).
     classes: list = field(default_factory=list)
-    # polygon: Ultralytics' masks.xy polygons filled at the image resolution (what the reference code uses);
+    # polygon: Ultralytics' masks.xy polygons filled at the image resolution (what the authors' code uses);
     # input: its mask bitmaps (masks.data) resized to the image; native: its retina_masks=True path.
     mask_mode: Literal["polygon", "input", "native"] = "polygon"
 
@@ -157,33 +157,32 @@ class OdometryConfig:
     # "icp": frame-to-local-map ICP (Sec. III-A); "given": poses.txt of the sequence (mapping-only mode).
     mode: Literal["icp", "given"] = "icp"
     # point_to_point: the paper's / KISS-ICP's residual. point_to_plane (default): the same ICP with the residual
-    # along the map point's normal (map points without a planar neighbourhood keep point-to-point); on the simulated
-    # glasshouse row at stride 8 it cuts the drift from ~6 % to ~0.3-0.5 % of the distance (see the odometry package).
+    # along the map point's normal (map points without a planar neighbourhood keep point-to-point); it cuts the drift
+    # several-fold on the simulated glasshouse row (measured: docs/defaults.md).
     residual: Literal["point_to_plane", "point_to_point"] = "point_to_plane"
     # Depth range of the points the ICP of `map` uses: (dataset.depth_min_m, max(dataset.depth_max_m, this)). The
     # fruit gate (dataset.depth_max_m) keeps the current row's fruits; registration wants more: a heading error
     # shows as parallax between near and far structure, and within 0.4-1.0 m of a row the scene is nearly one
-    # surface, so a sideways translation and a small turn look alike. On the simulated 6 m rows (camera 0.6 m from
-    # the plants, the next row at 1.6 m) 1.0 m gives 1.8-2.2 % drift, 2.0 m 0.4-0.8 %. Set it to where the sensor
-    # still measures static structure (next row, floor, pipes) to ~1-2 cm; set it to dataset.depth_max_m for a
-    # close-up scene with nothing static behind it. What the ICP registers beyond the fruit gate is saved with the
-    # map (map.npz far_points): `associate` registers against it; on a reference without it (older outputs, or
-    # this set to the fruit gate) `associate` uses the fruit gate only, as current points without a reference
-    # counterpart would lock in the start offset.
+    # surface, so a sideways translation and a small turn look alike (2.0 m against 1.0 m on simulated rows:
+    # docs/defaults.md). Set it to where the sensor still measures static structure (next row, floor, pipes) to
+    # ~1-2 cm; set it to dataset.depth_max_m for a close-up scene with nothing static behind it. What the ICP
+    # registers beyond the fruit gate is saved with the map (map.npz far_points): `associate` registers against it;
+    # on a reference without it (older outputs, or this set to the fruit gate) `associate` uses the fruit gate only,
+    # as current points without a reference counterpart would lock in the start offset.
     depth_max_m: Pos = 2.0
     # Pixel stride of the points the ICP registers (at least dataset.image_stride; a denser map stride keeps this
-    # one for the ICP). The ICP thins the frame to 1-3 cm voxels anyway: at 8 (the reference's paper setting) a 1 cm
+    # one for the ICP). The ICP thins the frame to 1-3 cm voxels anyway: at 8 (the authors' paper setting) a 1 cm
     # voxel still gets a pixel up to ~0.8 m, and denser pixels cost time without improving the pose.
     image_stride: PosInt = 8
-    # None: the reference's rule on the ICP's depth range, voxel_size = depth_max / 100 (0.02 m at 2 m), frame
-    # downsampling 1.5 voxels (the reference at depth_max 1.0 m: 0.01 / 0.015).
+    # None: the authors' code's rule on the ICP's depth range, voxel_size = depth_max / 100 (0.02 m at 2 m), frame
+    # downsampling 1.5 voxels (the authors' code at depth_max 1.0 m: 0.01 / 0.015).
     voxel_size_m: Optional[Pos] = None
     frame_voxel_size_m: Optional[Pos] = None
     max_points_per_voxel: PosInt = 5
-    # Reference: local_map_size = 3 * depth_max.
+    # The authors' code: local_map_size = 3 * depth_max.
     local_map_radius_m: Pos = 3.0
     # KISS-ICP adaptive threshold sigma (correspondences up to 3 sigma, robust kernel of scale sigma). The
-    # reference's values (initial 2.0 m, min_motion 0.01 m) are LiDAR-scale: at glasshouse speed almost no model
+    # authors' code's values (initial 2.0 m, min_motion 0.01 m) are LiDAR-scale: at glasshouse speed almost no model
     # error exceeds 1 cm, so sigma stays ~2 m and nothing is ever rejected. Scaled to a 1 m depth range instead (the
     # initial value is the uncertainty of the first guesses: the first motion, the start offset of a later session):
     initial_threshold_m: Pos = 0.05
@@ -204,9 +203,8 @@ class OdometryConfig:
     # light, stereo and ToF cameras lose precision with the square of the range; Kinect: ~1.5 mm at 1 m, 2.5 cm at
     # 4 m, Khoshelham and Elberink 2012); set the two from the sensor's datasheet (only their ratio matters). The
     # far points (the next row, a wall) carry the parallax that tells a turn from a sideways move, but their noise
-    # and sparse normals bias the turn when they weigh as much as the near ones: on random simulated rows with a
-    # next row within the ICP range the weights cut the worst drift from 4.9 % to 1.2 %, and on TUM fr1/xyz they
-    # lower the RPE (4.8 -> 4.1 mm). Off: every residual weighs the same (KISS-ICP, the authors' code).
+    # and sparse normals bias the turn when they weigh as much as the near ones (measured on random simulated rows
+    # and TUM fr1/xyz: docs/defaults.md). Off: every residual weighs the same (KISS-ICP, the authors' code).
     depth_weighting: bool = True
     depth_noise_base_m: NonNeg = 0.001
     depth_noise_quadratic_per_m: NonNeg = 0.0015
@@ -216,9 +214,8 @@ class OdometryConfig:
     min_eigen_ratio: Annotated[float, Range(0, 1, hi_open=True)] = 0.002
     # Register only the points the previous frame had in its image and depth range. The rest is ground the map
     # has not seen: its nearest map points lie on the map's border, behind it, and pull the estimate back along
-    # the motion, more so the more the camera moves per frame (random rows at 6 frames/s, 4-6 cm per frame:
-    # end-point drift 0.9-1.2 % -> 0.5-0.8 %). Everything is still integrated. Ignored while a reference map is
-    # registered against (it covers that ground too).
+    # the motion, more so the more the camera moves per frame (measured: docs/defaults.md). Everything is still
+    # integrated. Ignored while a reference map is registered against (it covers that ground too).
     seen_points_only: bool = True
 
 
@@ -226,18 +223,18 @@ class OdometryConfig:
 class TrackingConfig:
     # centers3d: 3D nearest neighbour (Lobefaro et al. 2025); centers2d / iou: the paper's 2D baselines (Table III).
     method: Literal["centers3d", "centers2d", "iou"] = "centers3d"
-    # Reference: instance_centers_th = 0.005 m^2 on squared distance, i.e. 0.0707 m.
+    # The authors' code: instance_centers_th = 0.005 m^2 on squared distance, i.e. 0.0707 m.
     gate_m: Pos = 0.0707
     # surface: the box-centre pixel's 3D point, as the paper (it lies on the fruit's visible skin); center: that
     # point pushed one estimated radius further along the viewing ray, i.e. the fruit's centre for a round fruit,
     # which does not depend on where the fruit was seen from.
     centroid: Literal["surface", "center"] = "center"
-    # overwrite: the stored centroid is replaced by the newest (Sec. III-B, Fig. 3); cma: running mean (Lee et al.
-    # 2025, Eq. 7).
+    # overwrite: the stored centroid is replaced by the newest (Sec. III-B, Fig. 3); cma: running mean (Lee et al.,
+    # Eq. 7).
     update: Literal["overwrite", "cma"] = "overwrite"
-    # Reference centers2d: squared pixel distance <= 300.
+    # The authors' code, centers2d: squared pixel distance <= 300.
     gate_px: Pos = 17.32
-    # Reference IoU method: box IoU >= 0.1.
+    # The authors' code, IoU method: box IoU >= 0.1.
     min_iou: Annotated[float, Range(0, 1, lo_open=True)] = 0.1
     # After the session, join tracks of one fruit seen in two stretches (centroids within gate_m, never seen in
     # the same frame), e.g. when it was hidden by a leaf and its centroid moved more than the gate meanwhile.
@@ -246,14 +243,14 @@ class TrackingConfig:
 
 @dataclass
 class MappingConfig:
-    # Voxel edge of the labelled map (reference: depth_max / 100).
+    # Voxel edge of the labelled map (the authors' code: depth_max / 100).
     voxel_size_m: Pos = 0.01
 
 
 @dataclass
 class AlignmentConfig:
     # Stable features (Sec. III-D): reference-map points in this band along the world up axis (plant bases, pots,
-    # pipes). The reference code uses z in [0.0, 1.2] m.
+    # pipes). The authors' code uses z in [0.0, 1.2] m.
     stable_min_m: float = 0.0
     stable_max_m: float = 1.2
     up_axis: Annotated[int, Range(0, 2)] = 2
@@ -305,7 +302,7 @@ class AlignmentConfig:
 
 @dataclass
 class AssociationConfig:
-    # Reference: instance_centers_th + 0.05 = 0.055 m^2 on squared distance, i.e. 0.2345 m.
+    # The authors' code: instance_centers_th + 0.05 = 0.055 m^2 on squared distance, i.e. 0.2345 m.
     ref_gate_m: Pos = 0.2345
     # hungarian: one-to-one assignment of whole tracks at the end of the session; greedy: the paper's per-frame rule.
     final_assignment: Literal["hungarian", "greedy"] = "hungarian"
@@ -313,11 +310,9 @@ class AssociationConfig:
     # Q3 + 3 IQR of the matched displacements (Tukey's far-out fence, about 4x the mean for gamma-like
     # displacements; Lobefaro et al. 2025, Table V: std ~ mean) are refused, so a young fruit that appeared near a
     # harvested green one (which the ripening order below cannot tell apart) does not inherit its id. It trades
-    # recall for precision, about evenly: on true fruit positions of 20 random rows at 3 cm mean displacement
-    # (benchmarks/association_ceiling.py) the worst precision goes from 93.6 to 95.6 % and the worst recall from
-    # 95.7 to 93.5 %; on a test row it cut a true pair that had moved 14.8 cm (fence 10.4 cm, 22 pairs). Off by
-    # default, as in the paper: real rows mix still and handled plants, whose far movers it would cut. At 17 cm
-    # mean the fence stays above ref_gate_m. Needs adaptive_min_pairs first pairs.
+    # recall for precision, about evenly (measured: docs/defaults.md), and can cut a true pair that moved more than
+    # the others. Off by default, as in the paper: real rows mix still and handled plants, whose far movers it would
+    # cut. At 17 cm mean the fence stays above ref_gate_m. Needs adaptive_min_pairs first pairs.
     adaptive_gate: bool = False
     adaptive_min_pairs: PosInt = 10
     # Fruits ripen (green -> yellow/orange -> red) and never turn back: a pair whose current colour is greener
@@ -327,9 +322,8 @@ class AssociationConfig:
     max_hue_regress_deg: Annotated[float, Range(0, 360)] = 30.0
     # Lowe's ratio test on the final pairs: a pair is kept only when its distance is below this times the distance
     # to the next candidate of either fruit; the others get new ids. 1 = off (the paper keeps every pair in the
-    # gate). Lower it when a wrong id costs more than a lost one (growth curves). On true fruit positions of 20
-    # random rows (benchmarks/association_ceiling.py), 0.5 takes the mean precision from 98.9 to 99.6 % at 3 cm
-    # mean displacement (recall 98.7 -> 87.4 %) and from 63.5 to 90.7 % at 17 cm (recall 56.6 -> 23.7 %).
+    # gate). Lower it when a wrong id costs more than a lost one (growth curves); what 0.5 trades is in
+    # docs/defaults.md.
     max_distance_ratio: Annotated[float, Range(0, 1, lo_open=True)] = 1.0
     # Between two visits a few days to weeks apart most fruits stay (the paper's rows: 80-90 %). When fewer than
     # this fraction of the fruits (of the smaller of the two sessions, each with at least min_fruits_to_judge)
@@ -341,9 +335,9 @@ class AssociationConfig:
 
 @dataclass
 class EvaluationConfig:
-    # Seed 000 Sec. IV-B: predicted and ground-truth instances match when sphere IoU > 0.25.
+    # Lobefaro et al. 2025, Sec. IV-B: predicted and ground-truth instances match when sphere IoU > 0.25.
     sphere_iou_threshold: Annotated[float, Range(0, 1, hi_open=True)] = 0.25
-    # Seed 002: a fruit counts once it was observed N_min = 3 times.
+    # Lee et al.: a fruit counts once it was observed N_min = 3 times.
     min_observations: NonNegInt = 3
     # TrackEval CLEAR / Identity similarity threshold.
     mot_threshold: Annotated[float, Range(0, 1, lo_open=True)] = 0.5
@@ -351,13 +345,13 @@ class EvaluationConfig:
     # MotChallenge2DBox) or of the masks themselves ("mask").
     mot_similarity: Literal["box", "mask"] = "box"
     # A second prediction on a GT fruit already matched in the same frame: "fp" counts it as a false positive
-    # (an extra instance); "ignore" drops it silently, as the reference code does.
+    # (an extra instance); "ignore" drops it silently, as the authors' code does.
     duplicate_predictions: Literal["fp", "ignore"] = "fp"
     # Table I: move the predicted maps into the GT world frame by the first poses (gt_0 * pred_0^-1, the reference
     # session's for both maps of a pair) before matching spheres; needs gt_poses.txt. Off: compare maps as stored.
     align_maps_first_pose: bool = True
-    # KITTI-style RPE: segment lengths along the GT path (the reference uses 1, 5, 10, 20 m on 34 m rows) and the
-    # step between segment starts in frames (reference: 10). Lengths longer than the path are left out.
+    # KITTI-style RPE: segment lengths along the GT path (the authors' code uses 1, 5, 10, 20 m on 34 m rows) and the
+    # step between segment starts in frames (the authors' code: 10). Lengths longer than the path are left out.
     rpe_segment_lengths_m: Annotated[list, Range(0, None, lo_open=True)] = field(
         default_factory=lambda: [1.0, 2.0, 5.0, 10.0, 20.0])
     rpe_step_frames: PosInt = 10
@@ -525,7 +519,7 @@ class CheckConfig:
 
 @dataclass
 class CountingConfig:
-    """``fruittrack count``: fruit counting and density maps over multi-pass drives (Lee et al. 2025, Sec. 4).
+    """``fruittrack count``: fruit counting and density maps over multi-pass drives (Lee et al., Sec. 4).
 
     The association gate follows Lee et al.'s rule: d_th = 0.075 m for pears of 83.2-95.1 mm, i.e. just below the
     smallest fruit diameter, so two touching fruits never share an instance while a few centimetres of
@@ -644,8 +638,8 @@ class MultipassConfig:
 
 @dataclass
 class MonocularConfig:
-    """``fruittrack track-video``: fruit tracks and 3D fruit positions from colour frames alone (Santos 2025,
-    multi-fruit tracking with CoTracker: point tracks in short windows drive both the MOT and the SfM)."""
+    """``fruittrack track-video``: fruit tracks and 3D fruit positions from colour frames alone (the
+    CoTracker fruit-tracking paper: point tracks in short windows drive both the MOT and the SfM)."""
 
     # sfm: the windowed point-track loop with structure from motion; iou / centers2d: the 2D baselines of
     # tracking.py on the same boxes (previous-frame matching), for comparison.
@@ -691,8 +685,8 @@ class MonocularConfig:
     init_min_points: int = 30
     init_min_parallax_px: float = 30.0
     # Triangulate a landmark once its rays span this angle and its largest reprojection error is below this. Depth
-    # error per pixel of noise ~ 1 / (f * angle): at f ~ 600 px, 3 deg gives ~3 % (1 deg: ~10 %, which let the
-    # scale drift by 7 % over 0.5 m on a simulated row; 3 deg: 0.9 %).
+    # error per pixel of noise ~ 1 / (f * angle): at f ~ 600 px, 3 deg gives ~3 % (1 deg: ~10 %; the scale drift
+    # each gave on a simulated row: docs/defaults.md).
     min_triangulation_angle_deg: float = 3.0
     triangulation_max_error_px: float = 3.0
     # Bundle adjustment over the last ba_local_windows windows every ba_interval_windows windows (Sec. 2.7 optimises

@@ -180,7 +180,7 @@ class TrackBook:
         t = self.tracks[tid]
         n = len(t.observations)
         if n and self.update == "cma":
-            t.centroid = (t.centroid * n + centroid) / (n + 1)  # cumulative moving average (Lee et al. 2025 Eq. 7)
+            t.centroid = (t.centroid * n + centroid) / (n + 1)  # cumulative moving average (Lee et al., Eq. 7)
         else:
             t.centroid = np.array(centroid, dtype=np.float64)  # overwrite with the newest (Lobefaro et al. 2025 Fig. 3)
         t.observations.append(np.array(centroid, dtype=np.float64))

@@ -1,18 +1,19 @@
-"""Fruit counting (seed 002 Sec. 6.2.1, seed 004 Table 2): predicted versus ground-truth number of fruits.
+"""Fruit counting (Lee et al., Sec. 6.2.1; the CoTracker fruit-tracking paper, Table 2): predicted versus
+ground-truth number of fruits.
 
 GT count: distinct GT ids in the evaluated masks (the fruits the camera saw), or, without masks, the rows of
 ``gt_fruits.csv`` with status ``present`` or ``new`` (harvested fruits are gone). Predicted count: rows of the run's
-``fruits.csv``, and the confirmed count with at least ``N_min`` observations (seed 002: N_min = 3), or the distinct
-predicted ids in the masks when there is no fruits.csv. The relative error is signed, (pred - gt) / gt, as seed
-004's "Error" column.
+``fruits.csv``, and the confirmed count with at least ``N_min`` observations (Lee et al.: N_min = 3), or the distinct
+predicted ids in the masks when there is no fruits.csv. The relative error is signed, (pred - gt) / gt, as the
+"Error" column of the CoTracker fruit-tracking paper.
 
-With masks, the track-level breakdown of seed 002's error analysis: each predicted id votes for the GT it was matched
+With masks, the track-level breakdown of Lee et al.'s error analysis: each predicted id votes for the GT it was matched
 to in most frames; ``missed_fruits`` are GT fruits no predicted id votes for, ``duplicate_tracks`` the extra ids
 voting for an already claimed fruit (double counts), ``spurious_tracks`` ids never matched to a fruit. Then
 ``pred ids in masks = gt_count - missed + duplicates + spurious``.
 
 Field counting (:func:`evaluate_field_count`, ``fruittrack eval-count``): the counted fruits of a multi-pass drive
-matched in 3D with the countable ground-truth fruits, with Lee et al. 2025's figures (count error and accuracy,
+matched in 3D with the countable ground-truth fruits, with Lee et al.'s figures (count error and accuracy,
 misses, false positives, double counts within / beyond d_th) and the density MAE per cell (their Fig. 11).
 """
 
@@ -135,13 +136,13 @@ def evaluate_counting(frames: Optional[Sequence[FrameInstances]] = None, matches
 
 
 # --------------------------------------------------------------------------------------------- field counting
-# Lee et al. 2025 Sec. 5.3 and 6.2: a run's counted fruits (fruits.csv of `count` or `map`) against the ground truth
+# Lee et al., Sec. 5.3 and 6.2: a run's counted fruits (fruits.csv of `count` or `map`) against the ground truth
 # of `simulate-field` (gt_counting.csv, gt_count.json), matched in 3D.
 
 
 @dataclass(frozen=True)
 class FieldCountResult:
-    """Counting figures of Lee et al. 2025 (Sec. 6.2.1) and the density MAE of Fig. 11.
+    """Counting figures of Lee et al. (Sec. 6.2.1) and the density MAE of Fig. 11.
 
     Matching: counted fruits and countable GT fruits are paired one-to-one within ``match_radius_m`` (Hungarian
     method, most pairs first, then least total distance); the rest of the counted fruits are paired the same way
