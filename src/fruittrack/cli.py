@@ -1,4 +1,8 @@
-"""Command line: adapts arguments, owns logging, progress bars and the closing summary; the one error boundary."""
+"""Command line: adapts arguments, owns logging, progress bars and the closing summary; the one error boundary.
+
+Why one long module: it is every command's argument list and nothing else (no logic beyond adapting arguments and
+the one error boundary).
+"""
 
 from __future__ import annotations
 

@@ -4,6 +4,9 @@ Defaults live here, in code, with units in the names. A YAML file overrides them
 ``--set section.key=value`` flags override the file. Only factories read this object: components take plain typed
 arguments. Where a default comes from Lobefaro et al. 2025 or the authors' code it says so; see docs in README for
 how a user should set the thresholds that matter.
+
+Why one long module: every default and range check of every stage lives in this one schema, on purpose, and about
+half of it is the comments that say how to set each value.
 """
 
 from __future__ import annotations

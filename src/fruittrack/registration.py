@@ -30,6 +30,9 @@ while floor, pots, stems, pipes and the structure behind the row agree to the se
 kernel of the level's voxel size and correspondences only up to three voxels, the fine levels are decided by what
 stayed. Directions the anchors do not constrain (a floor and pipes along the row fix nothing along the row) are
 detected from the Hessian's spectrum and keep the prior instead of a step (:func:`fruittrack.odometry.solve_constrained`).
+
+Why one long module: the bootstrap, the start-offset search, the fruit evidence and the checks along the session
+share the anchor map and the fit types, and read best as one story.
 """
 
 from __future__ import annotations
@@ -289,38 +292,53 @@ def search_alignment(source, anchors: AnchorMap, T_guess: np.ndarray, s: "Settin
     bounds; a turn about the submap's centroid, a metre ahead, would move the robot by more than the radius); None:
     the centroid."""
     samples = _samples(source, anchors)
-    src_all = samples.points
     v0 = anchors.voxel_sizes_m[0]
-    src0 = _sample(src_all, v0, 500, s.seed)
-    tree0 = anchors.levels[0][2]
-    if tree0 is None or len(src0) < 12:
+    src0 = _sample(samples.points, v0, 500, s.seed)
+    if anchors.levels[0][2] is None or len(src0) < 12:
         raise AlignmentError("too few points to register the session to the reference")
+    P0 = transform(T_guess, src0)
+    pivot = P0.mean(axis=0) if pivot_world is None else np.asarray(pivot_world, dtype=np.float64).reshape(3)
+    fruits = None
+    if fruits_odom is not None and ref_fruits_world is not None and len(fruits_odom) >= 5 \
+            and len(ref_fruits_world) >= 5:  # hypotheses that put the fruits where the reference had them, too
+        fruits = (transform(T_guess, np.asarray(fruits_odom, dtype=np.float64).reshape(-1, 3)),
+                  cKDTree(np.asarray(ref_fruits_world, dtype=np.float64).reshape(-1, 3)), fruit_cap_m)
+    by_overlap, by_fruit, n_hyp = _grid_hypotheses(P0, pivot, anchors, T_guess, s, fruits)
+    fits: list[tuple[SubmapFit, str]] = [(register_submap(samples, anchors, T_guess), "guess")]
+    sep = (2 * v0, 2 * s.search_yaw_step_deg)
+    kept = _distinct(by_overlap, [], 10, *sep)
+    kept_f = _distinct(by_fruit, kept, 6, *sep)
+    fits += [(register_submap(samples, anchors, T), "search") for T in kept + kept_f]
+    if s.global_registration and max(f.fitness for f, _ in fits) < s.min_fitness:
+        fits += _global_hypothesis(samples, anchors, s)
+    return _choose(fits, T_guess, anchors, guess_margin, n_hyp)
+
+
+def _grid_hypotheses(P0: np.ndarray, pivot: np.ndarray, anchors: AnchorMap, T_guess: np.ndarray, s: "Settings",
+                     fruits: tuple | None) -> tuple[list, list, int]:
+    """Score every offset and turn of the search grid by its overlap as it stands (one k-d tree query per turn
+    for all shifts), a correlation search: the 20 best transforms per turn, best first, and, with ``fruits``
+    (the submap's fruits under the guess, a tree of the reference's, the distance cap), the 10 per turn whose
+    fruits lie nearest to the reference's. Only these are refined by ICP."""
+    v0, tree0 = anchors.voxel_sizes_m[0], anchors.levels[0][2]
     up = np.zeros(3)
     up[s.up_axis] = 1.0
     e1 = np.eye(3)[(s.up_axis + 1) % 3]
     e2 = np.cross(up, e1)
-    P0 = transform(T_guess, src0)
-    c = P0.mean(axis=0) if pivot_world is None else np.asarray(pivot_world, dtype=np.float64).reshape(3)
-    radius_m = s.search_radius_m
+    radius_m, c = s.search_radius_m, pivot
     steps = np.arange(-radius_m, radius_m + 1e-9, s.search_step_m) if s.search_step_m > 0 else np.zeros(1)
     ab = np.array([(x, y) for x in steps for y in steps if x * x + y * y <= radius_m * radius_m + 1e-9])
     shifts = ab[:, :1] * e1 + ab[:, 1:] * e2  # (S,3)
     yaws = np.radians(np.arange(-s.search_yaw_deg, s.search_yaw_deg + 1e-9, s.search_yaw_step_deg)) \
         if s.search_yaw_step_deg > 0 else np.zeros(1)
-    # score every hypothesis by its overlap as it stands (one k-d tree query per turn for all shifts), then refine
-    # the best distinct ones: a correlation search, with ICP only where it pays
     scored, by_fruit = [], []
-    use_fruits = fruits_odom is not None and ref_fruits_world is not None and len(fruits_odom) >= 5 \
-        and len(ref_fruits_world) >= 5
-    if use_fruits:  # hypotheses that put the fruits where the reference had them, as candidates too
-        ftree = cKDTree(np.asarray(ref_fruits_world, dtype=np.float64).reshape(-1, 3))
-        F0 = transform(T_guess, np.asarray(fruits_odom, dtype=np.float64).reshape(-1, 3))
     for yaw in yaws:
         R = _rot_about(up, float(yaw))
         Q = (P0 - c) @ R.T + c
         d, _ = tree0.query((Q[None, :, :] + shifts[:, None, :]).reshape(-1, 3), k=1,
                            distance_upper_bound=1.5 * v0)
         score = np.isfinite(d).reshape(len(shifts), -1).mean(axis=1)
+
         def hyp(k: int) -> np.ndarray:
             D = np.eye(4)
             D[:3, :3] = R
@@ -329,31 +347,36 @@ def search_alignment(source, anchors: AnchorMap, T_guess: np.ndarray, s: "Settin
 
         for k in np.argsort(-score, kind="stable")[:20]:
             scored.append((float(score[k]), float(np.degrees(yaw)), hyp(int(k))))
-        if use_fruits:
+        if fruits is not None:
+            F0, ftree, cap = fruits
             Qf = (F0 - c) @ R.T + c
             df, _ = ftree.query((Qf[None, :, :] + shifts[:, None, :]).reshape(-1, 3), k=1)
-            med = np.mean(np.minimum(df, fruit_cap_m).reshape(len(shifts), -1), axis=1)
+            med = np.mean(np.minimum(df, cap).reshape(len(shifts), -1), axis=1)
             for k in np.argsort(med, kind="stable")[:10]:
                 by_fruit.append((float(med[k]), float(np.degrees(yaw)), hyp(int(k))))
     scored.sort(key=lambda x: -x[0])
     by_fruit.sort(key=lambda x: x[0])
-    fits: list[tuple[SubmapFit, str]] = [(register_submap(samples, anchors, T_guess), "guess")]
-    sep = (2 * v0, 2 * s.search_yaw_step_deg)
-    kept = _distinct([T for _, _, T in scored], [], 10, *sep)
-    kept_f = _distinct([T for _, _, T in by_fruit], kept, 6, *sep)
-    fits += [(register_submap(samples, anchors, T), "search") for T in kept + kept_f]
-    n_hyp = len(shifts) * len(yaws)
-    if s.global_registration and max(f.fitness for f, _ in fits) < s.min_fitness:
-        from .alignment import global_register
+    return [T for _, _, T in scored], [T for _, _, T in by_fruit], len(shifts) * len(yaws)
 
-        voxel = s.global_voxel_size_m or _adaptive_voxel(src_all, anchors.points)
-        try:  # only a hypothesis here: its own acceptance tests are left to the comparison below
-            g = global_register(src_all, anchors.points, voxel_size_m=voxel, max_iterations=s.ransac_max_iterations,
-                                confidence=s.ransac_confidence, seed=s.seed, min_fitness=0.0, max_rmse_m=1.0,
-                                max_ambiguity=2.0, min_support=3)
-            fits.append((register_submap(samples, anchors, g.T_target_from_source, first_level=1), "global"))
-        except AlignmentError as e:
-            log.debug("global registration gave no hypothesis: %s", e)
+
+def _global_hypothesis(samples: SubmapSamples, anchors: AnchorMap, s: "Settings") -> list:
+    """FPFH global registration as one more hypothesis (none when it finds nothing); its own acceptance tests
+    are left to the comparison of :func:`_choose`."""
+    from .alignment import global_register
+
+    voxel = s.global_voxel_size_m or _adaptive_voxel(samples.points, anchors.points)
+    try:
+        g = global_register(samples.points, anchors.points, voxel_size_m=voxel, max_iterations=s.ransac_max_iterations,
+                            confidence=s.ransac_confidence, seed=s.seed, min_fitness=0.0, max_rmse_m=1.0,
+                            max_ambiguity=2.0, min_support=3)
+    except AlignmentError as e:
+        log.debug("global registration gave no hypothesis: %s", e)
+        return []
+    return [(register_submap(samples, anchors, g.T_target_from_source, first_level=1), "global")]
+
+
+def _choose(fits: list, T_guess: np.ndarray, anchors: AnchorMap, guess_margin: float, n_hyp: int) -> SearchResult:
+    """The best refined fit (the guess, ``fits[0]``, among near-equals) and how unique it is."""
     guess_fit = fits[0][0]
     best, method = max(fits, key=lambda fm: fm[0].fitness)
     if best.fitness <= guess_fit.fitness * (1.0 + guess_margin):

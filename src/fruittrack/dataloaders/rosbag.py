@@ -9,6 +9,9 @@ by message type (and image encoding) unless named. Colour and depth are paired o
 Reading is lazy: opening the bag reads every message of the image topics once to index the header stamps (memory
 per frame: a few integers); frames are then read in order through one streaming iterator that is restarted only
 when an earlier frame is asked for.
+
+Why one long module: both bag generations, their message layouts and the topic choice share one reader and its
+checks.
 """
 
 from __future__ import annotations

@@ -15,6 +15,9 @@ it neither breaks a track (no Frag) nor clears the continuity bonus of the previ
 > 0.8 (py-motmetrics uses >= 0.8).
 
 Similarity: ``"box"`` = IoU of the masks' bounding boxes (TrackEval's ``MotChallenge2DBox``), ``"mask"`` = mask IoU.
+
+Why one long module: the three metric families share TrackEval's matching step and are kept side by side so that
+each stays comparable, line by line, with TrackEval's own code.
 """
 
 from __future__ import annotations

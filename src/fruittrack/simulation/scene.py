@@ -19,6 +19,9 @@ features):
 floor, heating pipes, pots and stems never move; leaves are perturbed, some removed and some added
 (``leaf_redraw_fraction``, ``leaf_motion_scale``); fruits grow, move, ripen, some are harvested (never seen again)
 and new ones appear (ids above all previous ones). ``later_sessions_other_row`` breaks this on purpose.
+
+Why one long module: the whole simulated world (plants, fruits, leaves, pipes, floor, and how it evolves between
+sessions) is drawn in one place, from one random generator, so that a seed decides all of it.
 """
 
 from __future__ import annotations
