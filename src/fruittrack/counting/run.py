@@ -260,15 +260,28 @@ def _image_path(images_dir: Path, stem: str) -> Path:
     raise InputError(images_dir / f"{stem}.png", "missing; expected the image of every line of the image times file")
 
 
-def _run_lidar(inp: LidarInputs, out: Path, cfg: Config, overwrite: bool, progress: Progress) -> dict:
-    from ..io import Frame, atomic_output_dir, read_params, read_rgb
-    from .frustum import (HOW_BOX, HOW_CENTER, HOW_GATED, HOW_NONE, HOW_SMALL, localise_boxes, map_spacing_m,
-                          project_points)
+@dataclass
+class _LidarData:
+    """The LiDAR path's inputs, read and checked: map, image-time poses of the camera, intrinsics, boxes."""
+
+    points: np.ndarray  # (N,3) map, world frame
+    stems: list
+    T_world_from_lidar: np.ndarray  # (F,4,4) interpolated at the image times (not valid where not ok)
+    T_lidar_from_cam: np.ndarray  # (4,4)
+    ok: np.ndarray  # (F,) bool: the image lies inside the pose stream
+    cam: object  # CameraParams
+    passes: Optional[np.ndarray]
+    boxes: Optional[dict]  # stem -> (boxes (k,4) xyxy, scores); None: the segmenter on the images
+    spacing_m: float
+
+
+def _read_lidar(inp: LidarInputs, cfg: Config) -> _LidarData:
+    from ..io import read_params
+    from .frustum import map_spacing_m
     from .lidar_io import (interpolate_poses, read_boxes, read_image_times, read_kitti_poses_with_times,
                            read_point_map, read_transform, read_tum_poses)
 
-    c, d = cfg.counting, cfg.dataset
-    t0 = time.perf_counter()
+    c = cfg.counting
     points = read_point_map(inp.map_path)
     if inp.pose_format == "tum":
         pose_t, T_world_lidar = read_tum_poses(inp.poses_path)
@@ -286,61 +299,80 @@ def _run_lidar(inp: LidarInputs, out: Path, cfg: Config, overwrite: bool, progre
         raise InputError(inp.image_times_path.parent / "passes.txt",
                          "missing; counting.scope 'per_pass' needs one pass index per image")
     boxes = read_boxes(inp.boxes_path, stems) if inp.boxes_path is not None else None
-    segmenter = None
-    if boxes is None:
-        from ..segmentation import make_segmenter
-
-        if inp.images_dir is None or not Path(inp.images_dir).is_dir():
-            raise InputError(inp.images_dir or inp.image_times_path.parent / "rgb",
-                             "missing; without a box file the segmenter needs the images")
-        segmenter = make_segmenter(cfg.segmentation, _FolderShim(inp.masks_dir))
+    if boxes is None and (inp.images_dir is None or not Path(inp.images_dir).is_dir()):
+        raise InputError(inp.images_dir or inp.image_times_path.parent / "rgb",
+                         "missing; without a box file the segmenter needs the images")
     spacing = c.map_spacing_m if c.map_spacing_m is not None else map_spacing_m(points)
     T_wl, ok = interpolate_poses(pose_t, T_world_lidar, img_t, c.max_time_gap_s)
-    T_lidar_cam = np.linalg.inv(T_cam_lidar)
-    index = _GroundIndex(points, c.up_axis, cell_m=0.5)
-    tracker = _DatabaseTracker(FruitDatabase(c.resolved_gate_m()), passes, c.scope == "per_pass")
+    return _LidarData(points, stems, T_wl, np.linalg.inv(T_cam_lidar), ok, cam, passes, boxes, spacing)
+
+
+def _run_lidar(inp: LidarInputs, out: Path, cfg: Config, overwrite: bool, progress: Progress) -> dict:
+    """Input B: per image, the boxes (a box file, or the segmenter on the image) are localised in the map
+    (:func:`.frustum.localise_boxes`) and fed to the fruit database; then confirmation, merge, outputs."""
+    from ..io import Frame, atomic_output_dir, read_rgb
+    from .frustum import HOW_BOX, HOW_CENTER, HOW_GATED, HOW_NONE, HOW_SMALL
+
+    c = cfg.counting
+    t0 = time.perf_counter()
+    data = _read_lidar(inp, cfg)
+    segmenter = None
+    if data.boxes is None:
+        from ..segmentation import make_segmenter
+
+        segmenter = make_segmenter(cfg.segmentation, _FolderShim(inp.masks_dir))
+    index = _GroundIndex(data.points, c.up_axis, cell_m=0.5)
+    tracker = _DatabaseTracker(FruitDatabase(c.resolved_gate_m()), data.passes, c.scope == "per_pass")
     hows = {HOW_CENTER: 0, HOW_BOX: 0, HOW_NONE: 0, HOW_GATED: 0, HOW_SMALL: 0}
-    skipped, n_boxes = 0, 0
+    n_boxes = 0
     with atomic_output_dir(out, overwrite) as stage:
-        for i, stem in enumerate(stems):
-            if not ok[i]:
-                skipped += 1
+        for i, stem in enumerate(data.stems):
+            if not data.ok[i]:
                 continue
-            if boxes is not None:
-                b, _ = boxes[stem]
+            if data.boxes is not None:
+                b, _ = data.boxes[stem]
             else:
                 rgb = read_rgb(_image_path(Path(inp.images_dir), stem))
-                det = segmenter(Frame(i, stem, rgb, np.zeros(rgb.shape[:2], np.float32)))
-                b = det.boxes_xyxy.astype(np.float64)
+                b = segmenter(Frame(i, stem, rgb, np.zeros(rgb.shape[:2], np.float32))).boxes_xyxy.astype(np.float64)
             tracker.scope(i)
             n_boxes += len(b)
             if len(b):
-                T_world_cam = T_wl[i] @ T_lidar_cam
-                centre = T_world_cam[:3, 3]
-                near = index.within(centre, c.max_range_m)
-                pc, uv, _ = project_points(near, np.linalg.inv(T_world_cam), cam.K, cam.width, cam.height)
-                loc = localise_boxes(pc, uv, b, cam.K, T_world_cam, cam.width, cam.height, spacing,
-                                     c.center_area_fraction, c.depth_band_fraction_of_diameter, c.position,
-                                     d.depth_min_m, d.depth_max_m, d.depth_min_m,
-                                     c.min_size_fraction_of_diameter * c.fruit_min_diameter_m)
+                loc = _localise(data, index, i, b, cfg)
                 for h in hows:
                     hows[h] += int((loc.how == h).sum())
                 good = loc.how >= 0
                 if good.any():
                     tracker.db.associate(i, loc.positions_world[good], loc.diameters_m[good])
             if progress:
-                progress(i + 1, len(stems))
+                progress(i + 1, len(data.stems))
+        skipped = int((~data.ok).sum())
         if skipped:
             log.warning("%s: %d of %d images lie outside the pose stream by more than %.2f s; skipped",
-                        inp.image_times_path, skipped, len(stems), c.max_time_gap_s)
+                        inp.image_times_path, skipped, len(data.stems), c.max_time_gap_s)
+        sensor_positions = np.where(data.ok[:, None], data.T_world_from_lidar[:, :3, 3], np.nan)
         res = finish(tracker.db.instances(), c.min_observations, merge_radius_m(cfg), c.merge_max_shared_fraction,
-                     c.confirm_max_gap_frames, _passes_for_merge(cfg, passes, np.where(ok[:, None], T_wl[:, :3, 3], np.nan)),
+                     c.confirm_max_gap_frames, _passes_for_merge(cfg, data.passes, sensor_positions),
                      c.resolved_gate_m())
-        extra = {"input": "lidar", "images": len(stems), "images_without_pose": skipped, "boxes": n_boxes,
+        extra = {"input": "lidar", "images": len(data.stems), "images_without_pose": skipped, "boxes": n_boxes,
                  "boxes_localised_center": hows[HOW_CENTER], "boxes_localised_whole_box": hows[HOW_BOX],
                  "boxes_unlocalised": hows[HOW_NONE], "boxes_outside_depth_gate": hows[HOW_GATED],
                  "boxes_too_small": hows[HOW_SMALL],
-                 "map_points": int(len(points)), "map_spacing_m": round(float(spacing), 5), "position": c.position,
+                 "map_points": int(len(data.points)), "map_spacing_m": round(float(data.spacing_m), 5),
+                 "position": c.position,
                  "boxes_source": str(inp.boxes_path) if inp.boxes_path is not None else cfg.segmentation.method}
-        summary = _write_results(stage, res, cfg, points, extra, time.perf_counter() - t0, len(stems))
+        summary = _write_results(stage, res, cfg, data.points, extra, time.perf_counter() - t0, len(data.stems))
     return summary
+
+
+def _localise(data: _LidarData, index: "_GroundIndex", i: int, boxes_xyxy: np.ndarray, cfg: Config):
+    """The boxes of image ``i`` localised in the map points within ``counting.max_range_m`` of the camera."""
+    from .frustum import localise_boxes, project_points
+
+    c, d = cfg.counting, cfg.dataset
+    T_world_cam = data.T_world_from_lidar[i] @ data.T_lidar_from_cam
+    near = index.within(T_world_cam[:3, 3], c.max_range_m)
+    pc, uv, _ = project_points(near, np.linalg.inv(T_world_cam), data.cam.K, data.cam.width, data.cam.height)
+    return localise_boxes(pc, uv, boxes_xyxy, data.cam.K, T_world_cam, data.cam.width, data.cam.height,
+                          data.spacing_m, c.center_area_fraction, c.depth_band_fraction_of_diameter, c.position,
+                          d.depth_min_m, d.depth_max_m, d.depth_min_m,
+                          c.min_size_fraction_of_diameter * c.fruit_min_diameter_m)
