@@ -177,3 +177,13 @@ def test_agrees_with_trackeval_metric_classes_on_random_similarities():
             assert ours_c.to_dict()[k] == pytest.approx(c[k], abs=1e-9), k
         for k in ("IDF1", "IDTP", "IDFN", "IDFP"):
             assert ours_i.to_dict()[k] == pytest.approx(i[k], abs=1e-9), k
+
+
+def test_seqinfo_frame_rate_is_the_recordings(tmp_path):
+    from fruittrack.evaluation.run import _sequence_frame_rate
+
+    assert _sequence_frame_rate(tmp_path) == 0.0  # unknown
+    (tmp_path / "seqinfo.ini").write_text("[Sequence]\nname=s\nframeRate=15\nseqLength=3\n")
+    assert _sequence_frame_rate(tmp_path) == 15.0
+    (tmp_path / "seqinfo.ini").write_text("[Sequence]\nframeRate=fast\n")
+    assert _sequence_frame_rate(tmp_path) == 0.0

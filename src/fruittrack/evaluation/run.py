@@ -348,6 +348,22 @@ def _record(report: EvalReport, key: str, outcome) -> None:
         setattr(report, key, outcome)
 
 
+def _sequence_frame_rate(gt: Path) -> float:
+    """The recording's frame rate from ``GT/seqinfo.ini`` (``frameRate=``), 0 when unknown: MOTChallenge's
+    seqinfo.ini describes the sequence, not how fast the run processed it (which would make eval's output
+    differ from run to run)."""
+    p = Path(gt) / "seqinfo.ini"
+    if p.is_file():
+        for line in p.read_text(errors="replace").splitlines():
+            key, _, value = line.partition("=")
+            if key.strip() == "frameRate":
+                try:
+                    return float(value)
+                except ValueError:
+                    return 0.0
+    return 0.0
+
+
 def _write(report: EvalReport, cur: Session, ecfg, out: Path, overwrite: bool) -> None:
     """metrics.json, metrics.md and the MOTChallenge files (with TrackEval's cross-check) into ``out``, atomically."""
     from ..io import atomic_output_dir
@@ -355,9 +371,8 @@ def _write(report: EvalReport, cur: Session, ecfg, out: Path, overwrite: bool) -
     with atomic_output_dir(out, overwrite=overwrite) as stage:
         if cur.frames is not None:
             fs = cur.frames
-            fps = float(report.runtime.fps) if report.runtime and report.runtime.fps else 0.0
             files = mot_mod.write_motchallenge(fs.frames, stage / "mot", report.sequence,
-                                               (fs.shape[1], fs.shape[0]), fps)
+                                               (fs.shape[1], fs.shape[0]), _sequence_frame_rate(cur.gt))
             if ecfg.trackeval_crosscheck:
                 report.mot = dataclasses.replace(report.mot, trackeval=_crosscheck(files, report.mot))
         report.out = out
