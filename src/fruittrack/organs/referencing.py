@@ -1,8 +1,8 @@
 """Referencing of survey positions and epochs (Paffenholz & Harmening 2014, Sec. 3.2-3.3).
 
 Within an epoch the positions start from their a-priori poses (coarse registration) and are refined pair-wise
-against position 0 by ICP (Besl & McKay 1992; Open3D, point-to-point), the plant being still during the minute an
-epoch takes. Between epochs only the stable areas are used (the paper registers the plant's box; here: every point
+against position 0 by Generalized ICP (Segal et al. 2009, plane-to-plane; Open3D), the plant being still during the
+minute an epoch takes. Between epochs only the stable areas are used (the paper registers the plant's box; here: every point
 below the ground band, i.e. soil, pot, floor), and each epoch is registered to epoch 0 (point-to-plane: the
 stable areas are planes, pot walls and floor, seen alike in both epochs). Residuals are reported on
 the stable areas (RMS of the nearest-neighbour distances within the ICP distance, and the share of stable points
@@ -38,8 +38,10 @@ def _pcd(points: np.ndarray, voxel: float):
 
 
 def icp(source: np.ndarray, target: np.ndarray, max_distance_m: float, voxel_m: float, iterations: int,
-        T_init: np.ndarray | None = None, point_to_plane: bool = True) -> IcpResult:
-    """ICP of ``source`` onto ``target``: correspondences up to ``max_distance_m``, then a third of it."""
+        T_init: np.ndarray | None = None, method: str = "point_to_plane") -> IcpResult:
+    """ICP of ``source`` onto ``target``: correspondences up to ``max_distance_m``, then a third of it.
+
+    ``method``: "point_to_plane" (Chen & Medioni 1992) or "generalized" (Segal et al. 2009)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -47,9 +49,13 @@ def icp(source: np.ndarray, target: np.ndarray, max_distance_m: float, voxel_m: 
     T = np.eye(4) if T_init is None else T_init
     before = reg.evaluate_registration(src, tgt, max_distance_m, T)
     crit = reg.ICPConvergenceCriteria(max_iteration=iterations)
-    est = reg.TransformationEstimationPointToPlane() if point_to_plane else reg.TransformationEstimationPointToPoint()
     for dist in (max_distance_m, max_distance_m / 3):
-        T = reg.registration_icp(src, tgt, dist, T, est, crit).transformation
+        if method == "generalized":
+            T = reg.registration_generalized_icp(src, tgt, dist, T, reg.TransformationEstimationForGeneralizedICP(),
+                                                 crit).transformation
+        else:
+            T = reg.registration_icp(src, tgt, dist, T, reg.TransformationEstimationPointToPlane(),
+                                     crit).transformation
     after = reg.evaluate_registration(src, tgt, max_distance_m, T)
     return IcpResult(np.asarray(T).copy(), float(after.fitness), float(after.inlier_rmse), float(before.fitness),
                      float(before.inlier_rmse))
@@ -65,9 +71,10 @@ def register_positions(scans: list, max_distance_m: float, voxel_m: float, itera
     target = p0 @ T0[:3, :3].T + T0[:3, 3]
     out, poses, results = [target], [T0], []
     for pts, T in scans[1:]:
-        # Point-to-point: two views of a plant overlap only in part and sample it differently; on the simulated
-        # plant point-to-plane slid by 6-7 mm along the floor, point-to-point kept 4-5 mm (noise included).
-        r = icp(pts, target, max_distance_m, voxel_m, iterations, T_init=T, point_to_plane=False)
+        # Generalized ICP: two views of a plant overlap only in part and sample its thin leaves differently; a
+        # plane-to-plane model of both clouds ignores where on a surface each scanner's points fall. On the
+        # simulated plant (pose error at the plant): point-to-point 4-5 mm, point-to-plane 1-2 mm, GICP 0.2-0.4 mm.
+        r = icp(pts, target, max_distance_m, voxel_m, iterations, T_init=T, method="generalized")
         if r.fitness < 0.2:
             log.warning("survey position registration is weak (fitness %.2f): check the a-priori poses",
                         r.fitness)

@@ -7,8 +7,8 @@
 3. Region merging (the paper's "statistical hypothesis test", Harmening 2013, not published): adjacent segments
    are joined, best pair first, while one quadric height field over their union fits nearly as well as the two
    separate fits (variance ratio test, :func:`merge_regions`).
-4. Error class (label 0): points near the ground (soil, pot, floor), and segments that are too small, too long
-   (floor, walls, pipes) or too thin (stems, petioles) to be a leaf.
+4. Error class (label 0): segments lying mostly in the ground band (soil, pot, floor), and segments that are too
+   small, too long (floor, walls, pipes) or too thin (stems, petioles) to be a leaf.
 """
 
 from __future__ import annotations
@@ -285,8 +285,9 @@ def segment(points: np.ndarray, p: SegmentationParams) -> Segmentation:
     vox, vox_of = voxelize(points, p.voxel_size_m)
     vox_ground = np.zeros(len(vox), bool)
     np.logical_or.at(vox_ground, vox_of, ground)
-    keep = np.flatnonzero(~vox_ground)
-    pts = vox[keep]
+    # The ground band joins the graph: a leaf hanging over the pot's rim below the band stays whole, and the
+    # segments lying mostly in the band (soil, pot, floor) go to the error class afterwards.
+    pts = vox
     seconds = {"voxelize": time.perf_counter() - t0}
     t = time.perf_counter()
     normals = estimate_normals(pts, p.normal_radius_m) if len(pts) else np.zeros((0, 3))
@@ -309,21 +310,18 @@ def segment(points: np.ndarray, p: SegmentationParams) -> Segmentation:
     final = np.zeros(len(pts), np.int64)
     next_id = 1
     for s, ix in sorted(group_indices(merged).items()):
-        if len(ix) < p.min_organ_points:
+        if len(ix) < p.min_organ_points or vox_ground[ix].mean() >= 0.5:
             continue
         length, width = segment_shape(pts[ix])
         if length > p.max_organ_length_m or width < p.min_width_ratio * length:
             continue
         final[ix] = next_id
         next_id += 1
-    vox_labels = np.zeros(len(vox), np.int64)
-    vox_labels[keep] = final
+    vox_labels = final
     seconds["error_class"] = time.perf_counter() - t
-    contacts = _contacts(vox_labels[keep], edges)
+    contacts = _contacts(vox_labels, edges)
     contacts = {k: v for k, v in contacts.items() if k[0] > 0}
-    normals_all = np.zeros((len(vox), 3))
-    normals_all[keep] = normals
     log.debug("segmentation: %d voxels, %d edges, %d FH segments, %d after merging, %d organs", len(pts),
               len(edges), n_fh, int(merged.max()) + 1 if len(merged) else 0, next_id - 1)
-    return Segmentation(vox_labels[vox_of], vox, vox_labels, vox_of, normals_all, contacts, n_fh,
+    return Segmentation(vox_labels[vox_of], vox, vox_labels, vox_of, normals, contacts, n_fh,
                         int(merged.max()) + 1 if len(merged) else 0, seconds)
