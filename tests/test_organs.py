@@ -109,9 +109,10 @@ def test_simulated_plant_segmentation_and_linking(small_plants, tmp_path):
     ev = evaluate_simulated(epochs[0].parent, out)
     for e in ev["epochs"]:
         assert e["precision"] >= 0.9 and e["recall"] >= 0.9
-        # issue 18 asks for 10 % on fully visible leaves; measured up to 17 % on this small plant (not met yet)
-        assert e["table_leaves"] >= 6 and e["max_length_error"] < 0.25 and e["max_area_error"] < 0.25
-    assert ev["links"][0]["accuracy"] >= 0.9
+        # issue 18: lengths and areas within 10 % of the simulator's truth for fully visible leaves (measured
+        # up to 2.3 %; the lowest leaf hangs below the pot rim, into the ground band, and must stay whole)
+        assert e["table_leaves"] >= 6 and e["max_length_error"] < 0.10 and e["max_area_error"] < 0.10
+    assert ev["links"][0]["accuracy"] >= 0.9 and ev["links"][0]["present"] >= 6
 
 
 @pytest.mark.slow
@@ -130,8 +131,17 @@ def test_cli_end_to_end_with_survey_positions(small_plants, tmp_path):
     assert len(ids) == len(gt) and instance_scores(ids, gt).recall >= 0.9
     import json
 
+    from fruittrack.evaluation.organs import evaluate_simulated
+
     ref = json.loads((out / "referencing.json").read_text())
     assert ref["epochs"][1]["temporal_icp"]["rmse_m"] < 0.005
+    ev = evaluate_simulated(epochs[0].parent, out)
+    # survey positions a cm and a degree off a priori land within 1.5 mm of their true place (measured 0.1-0.7 mm)
+    assert all(err < 1.5 for errs in ev["referencing_mm"] for err in errs)
+    assert len(ev["referencing_mm"][1]) == 3
+    for e in ev["epochs"]:  # from the merged positions, the table still within the issue's 10 %
+        assert e["table_leaves"] >= 6 and e["max_length_error"] < 0.10 and e["max_area_error"] < 0.10
+    assert ev["links"][0]["accuracy"] >= 0.9
     # bad input: one line naming the file, exit 1
     assert main(["organs", str(tmp_path / "nope.ply"), "--out", str(tmp_path / "x")]) == 1
 

@@ -6,7 +6,8 @@
 - adjusted Rand index (Hubert & Arabie 1985) over all points (error class and ground-truth 0 included);
 - temporal link accuracy: of the leaves matched (IoU >= 0.5) in two epochs, the share whose two organs carry the
   same id;
-- organ-table errors: relative length and area errors of the matched, fully visible leaves.
+- organ-table errors: relative length and area errors of the matched, fully visible leaves;
+- referencing errors: how far the survey positions' points land from their true place (Sec. 3).
 """
 
 from __future__ import annotations
@@ -113,8 +114,11 @@ class TableErrors:
 
 
 def table_errors(scores: InstanceScores, organ_rows: dict, truth_rows: dict,
-                 min_visible_fraction: float = 0.9) -> TableErrors:
+                 min_visible_fraction: float = 0.99) -> TableErrors:
     """Relative errors (measured / true - 1) of the matched leaves with visible_fraction >= the threshold.
+
+    "Fully visible" (issue 18): every part of the blade hit, up to the 2000-sample estimate of visible_fraction.
+    A hidden tip of 4 % of the blade already shortens a leaf by 16 % (simulated plant 2), so 0.9 is not "fully".
 
     ``organ_rows``: organ id -> {length_m, area_m2, width_m}; ``truth_rows``: leaf id -> the same plus
     visible_fraction.
@@ -157,4 +161,39 @@ def evaluate_simulated(sim_root, organs_out, min_points: int = 30) -> dict:
         k += 1
     links = [link_accuracy(a, b) for a, b in zip(scores[:-1], scores[1:])]
     return {"epochs": per_epoch,
-            "links": [{"accuracy": x.accuracy, "correct": x.correct, "present": x.present} for x in links]}
+            "links": [{"accuracy": x.accuracy, "correct": x.correct, "present": x.present} for x in links],
+            "referencing_mm": referencing_errors(sim_root, organs_out)}
+
+
+def referencing_errors(sim_root, organs_out) -> list:
+    """Per epoch and survey position, the mean distance (mm) between where the estimated poses put its leaf
+    points and where they truly are (the plant frame of ``simulate-plants`` is epoch 0's frame: its position 0
+    has the true a-priori pose). Empty for epochs given as single clouds."""
+    import json
+    from pathlib import Path
+
+    from ..io import read_kitti_poses
+    from ..organs.io import CLOUD_SUFFIXES, read_cloud
+
+    sim_root, organs_out = Path(sim_root), Path(organs_out)
+    report = json.loads((organs_out / "referencing.json").read_text())
+    out = []
+    for k, e in enumerate(report["epochs"]):
+        if "T_epoch_from_scanner" not in e:
+            out.append([])
+            continue
+        T_ref = np.array(e["temporal_icp"]["T_ref_from_epoch"]) if e.get("temporal_icp") else np.eye(4)
+        scans = sorted(p for p in (sim_root / f"epoch_{k}" / "scans").iterdir() if p.suffix in CLOUD_SUFFIXES)
+        gt = read_kitti_poses(sim_root / f"epoch_{k}" / "gt_poses.txt")
+        labels = np.loadtxt(sim_root / f"epoch_{k}" / "gt_labels.txt", dtype=np.int64, ndmin=1)
+        errs, start = [], 0
+        for f, T_est, T_gt in zip(scans, e["T_epoch_from_scanner"], gt):
+            p = read_cloud(f)
+            leaf = labels[start:start + len(p)] > 0  # gt_labels follows the scans' order
+            start += len(p)
+            p = p[leaf]
+            T = T_ref @ np.array(T_est)
+            d = (p @ T[:3, :3].T + T[:3, 3]) - (p @ np.array(T_gt)[:3, :3].T + np.array(T_gt)[:3, 3])
+            errs.append(1000.0 * float(np.linalg.norm(d, axis=1).mean()))
+        out.append(errs)
+    return out

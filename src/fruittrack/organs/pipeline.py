@@ -237,13 +237,19 @@ def _resolve(raw: np.ndarray, ids: _Ids) -> np.ndarray:
 
 
 def _adjacency_from_labels(points: np.ndarray, labels: np.ndarray, radius: float) -> set:
-    """Pairs of organs (a < b) that touch: some points of both closer than ``radius`` (voxelised for speed)."""
+    """Pairs of organs (a < b) that touch: some points of both closer than ``radius``, on one point per cell of
+    radius / 2 and organ (a dense scan has thousands of points within the radius: memory, not evidence)."""
     from scipy.spatial import cKDTree
+
+    from .segmentation import voxelize
 
     fg = np.flatnonzero(labels > 0)
     if not len(fg):
         return set()
-    sub = fg[:: max(1, len(fg) // 60000)]
+    _, cell = voxelize(points[fg], radius / 2)
+    key = cell.astype(np.int64) * (int(labels.max()) + 1) + labels[fg]
+    _, first = np.unique(key, return_index=True)
+    sub = fg[np.sort(first)]
     pairs = cKDTree(points[sub]).query_pairs(radius, output_type="ndarray")
     la, lb = labels[sub][pairs[:, 0]], labels[sub][pairs[:, 1]]
     sel = la != lb
