@@ -1,6 +1,7 @@
 """Benchmark of ``fruittrack organs`` (issue 18), in parts of a few minutes each:
 
     nice -n 10 python benchmarks/bench_organs.py sim            # 3 plants x 3 epochs from survey positions
+    nice -n 10 python benchmarks/bench_organs.py motion         # the same with a week's growth and turn
     nice -n 10 python benchmarks/bench_organs.py sensitivity --seed 0   # k and the graph radius, one at a time
     nice -n 10 python benchmarks/bench_organs.py real-tomato    # the four days; time per epoch, peak memory
     nice -n 10 python benchmarks/bench_organs.py real-maize
@@ -37,13 +38,20 @@ SPECIES = {"tomato": {}, "maize": {"max_organ_length_m": 1.2, "min_width_ratio":
 FINE = {"voxel_size_m": 0.002, "normal_radius_m": 0.006, "graph_radius_m": 0.0045}
 
 
-def _sim(seed: int, epochs: int) -> Path:
+# Stronger change between epochs than the defaults (an hour to a day): a week of growth, leaves turning 0.15 rad.
+MOTION = {"growth_fraction": 0.2, "turn_std_rad": 0.15, "elevation_std_rad": 0.1}
+
+
+def _sim(seed: int, epochs: int, motion: bool = False) -> Path:
     from fruittrack.config import Config
     from fruittrack.simulation.plants import simulate_plants
 
-    sim = WORK / f"plants_s{seed}_e{epochs}"
+    sim = WORK / f"plants_s{seed}_e{epochs}{'_motion' if motion else ''}"
     if not (sim / f"epoch_{epochs - 1}" / "gt_leaves.csv").is_file():
-        simulate_plants(sim, Config(), epochs=epochs, seed=seed, overwrite=True)
+        cfg = Config()
+        for k, v in (MOTION if motion else {}).items():
+            setattr(cfg.plant_simulation, k, v)
+        simulate_plants(sim, cfg, epochs=epochs, seed=seed, overwrite=True)
     return sim
 
 
@@ -57,7 +65,7 @@ def _scores(ev: dict) -> dict:
             "links": ev["links"]}
 
 
-def part_sim(entry: dict) -> None:
+def part_sim(entry: dict, motion: bool = False) -> None:
     """Survey positions (referencing included) of three plants over three epochs, default configuration."""
     from fruittrack.config import Config
     from fruittrack.evaluation.organs import evaluate_simulated
@@ -65,8 +73,8 @@ def part_sim(entry: dict) -> None:
 
     rows = []
     for seed in (0, 1, 2):
-        sim = _sim(seed, 3)
-        out = WORK / f"organs_sim_s{seed}"
+        sim = _sim(seed, 3, motion)
+        out = WORK / f"organs_sim_s{seed}{'_motion' if motion else ''}"
         t = time.perf_counter()
         r = run_organs([sim / f"epoch_{k}" for k in range(3)], out, Config(), overwrite=True)
         ev = evaluate_simulated(sim, out)
@@ -76,7 +84,7 @@ def part_sim(entry: dict) -> None:
         print(rows[-1], flush=True)
     present = sum(x["present"] for r in rows for x in r["links"])
     correct = sum(x["correct"] for r in rows for x in r["links"])
-    entry["sim"] = {"runs": rows, "link_accuracy_all": round(correct / present, 4), "links_present": present,
+    entry["motion" if motion else "sim"] = {"simulation": MOTION if motion else "defaults", "runs": rows, "link_accuracy_all": round(correct / present, 4), "links_present": present,
                     "min_precision": min(min(r["precision"]) for r in rows),
                     "min_recall": min(min(r["recall"]) for r in rows),
                     "max_length_error": max(r["max_length_error"] for r in rows),
@@ -145,13 +153,13 @@ def part_real(entry: dict, name: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("part", choices=("sim", "sensitivity", "real-tomato", "real-maize"))
+    ap.add_argument("part", choices=("sim", "motion", "sensitivity", "real-tomato", "real-maize"))
     ap.add_argument("--seed", type=int, default=0, help="sensitivity: the simulated plant")
     a = ap.parse_args()
     entry: dict = {"command": "nice -n 10 python benchmarks/bench_organs.py " + " ".join(sys.argv[1:])}
     t = time.perf_counter()
-    if a.part == "sim":
-        part_sim(entry)
+    if a.part in ("sim", "motion"):
+        part_sim(entry, a.part == "motion")
     elif a.part == "sensitivity":
         part_sensitivity(entry, (a.seed,))
     else:

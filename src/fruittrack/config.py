@@ -766,16 +766,19 @@ class OrgansConfig:
     # than this many stable points: the epochs are taken as already registered (logged).
     min_stable_points: int = 200
     # --- spatial segmentation (Sec. 4.1)
-    # Voxel grid the graph is built on (~ the point spacing: 2.9 mm for the paper's scanner at 1 m); labels are
-    # propagated back to every input point.
+    # Voxel grid the graph is built on: at least the point spacing (2.9 mm for the paper's scanner at 1 m) and
+    # at most ~1/10 of the narrowest leaf (5 cm leaves: 4 mm; 2 cm leaflets: 2 mm). Labels go back to every point.
     voxel_size_m: float = 0.004
-    # Radius of the PCA neighbourhood of the normals: a few point spacings, well below a leaf's curvature radius.
+    # Radius of the PCA neighbourhood of the normals: ~3 voxels (enough points to average the range noise), well
+    # below a leaf's curvature radius and half the narrowest leaf.
     normal_radius_m: float = 0.012
-    # Radius graph (Sec. 4.1 "radius search"): must exceed the voxel spacing (every surface point gets neighbours)
-    # and stay below the gap between leaves that do not touch.
+    # Radius graph (Sec. 4.1 "radius search"): 2-2.5 voxels, above sqrt(3) voxels so that diagonal neighbours on
+    # a surface connect, below the gap between leaves that do not touch (docs/organs.md: sensitivity).
     graph_radius_m: float = 0.009
-    # Felzenszwalb-Huttenlocher constant of tau(C) = k / |C| (Eq. 3), in radians x points: small values
-    # over-segment, which the region merging repairs (the paper's choice).
+    # Felzenszwalb-Huttenlocher constant of tau(C) = k / |C| (Eq. 3), radians x voxels: a segment of |C| voxels
+    # may bridge k / |C| rad more than its own largest edge; k = 8 lets a 16-voxel patch grow over a 0.5 rad
+    # step. Small values over-segment, which the region merging repairs (the paper's choice); too large ones
+    # join touching leaves (docs/organs.md).
     fh_k: float = 8.0
     # Region merging: adjacent segments are joined when one quadric surface fits their union almost as well as
     # each alone: variance of the joint residuals / pooled variance of the separate fits <= this (a variance-ratio
