@@ -82,6 +82,9 @@ def part_sim(entry: dict, motion: bool = False) -> None:
                      "seconds_per_epoch_segment_match": [round(e.seconds["total"], 2) for e in r.epochs],
                      "referencing_mm": [[round(x, 2) for x in e] for e in ev["referencing_mm"]], **_scores(ev)})
         print(rows[-1], flush=True)
+        if seed == 0 and not motion:
+            for k in (0, 2):
+                shutil.copy(out / f"epoch_{k}.png", ROOT / "docs" / f"organs_sim_{k}.png")
     present = sum(x["present"] for r in rows for x in r["links"])
     correct = sum(x["correct"] for r in rows for x in r["links"])
     entry["motion" if motion else "sim"] = {"simulation": MOTION if motion else "defaults", "runs": rows, "link_accuracy_all": round(correct / present, 4), "links_present": present,
@@ -99,7 +102,7 @@ def part_sensitivity(entry: dict, seeds: tuple) -> None:
     from fruittrack.organs import run_organs
 
     d = Config().organs
-    grid = [("fh_k", k) for k in (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)]
+    grid = [("fh_k", k) for k in (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 256.0, 1024.0)]
     grid += [("graph_radius_m", r) for r in (0.005, 0.007, 0.012, 0.016)]
     rows = []
     for seed in seeds:
