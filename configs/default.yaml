@@ -301,7 +301,7 @@ organs:
   dp_tolerance_m: 0.004
   boundary_cell_m: null
   match_radius_m: 0.08
-  max_dtw_cost_m: 0.03
+  max_dtw_cost_m: 0.05
   max_combine: 2
 plant_simulation:
   leaves: 12

@@ -802,8 +802,11 @@ class OrgansConfig:
     # Candidates: segments of the other epoch whose centroid is within this radius (how far a leaf moves between
     # epochs: mm in minutes, a few cm in a day).
     match_radius_m: float = 0.08
-    # Accept a correspondence when its normalised warping cost (Eq. 5, metres per boundary vertex) is below this.
-    max_dtw_cost_m: float = 0.03
+    # Accept a correspondence when its normalised warping cost (Eq. 5, metres per boundary vertex) is below this:
+    # how far a boundary point moves about the leaf's centroid between epochs, ~L/2 x (turn in rad + growth
+    # fraction) for a leaf of length L: 25 cm, a week (0.15 rad, 20 %): 4.4 cm. At 3 cm a week's change lost
+    # 8-25 % of the links on simulated plants (docs/organs.md).
+    max_dtw_cost_m: float = 0.05
     # Up to this many adjacent segments are combined into one candidate (over-segmentation).
     max_combine: int = 2
 
