@@ -3,6 +3,7 @@
     nice -n 10 python benchmarks/bench_organs.py sim            # 3 plants x 3 epochs from survey positions
     nice -n 10 python benchmarks/bench_organs.py motion         # the same with a week's growth and turn
     nice -n 10 python benchmarks/bench_organs.py sensitivity --seed 0   # k and the graph radius, one at a time
+    nice -n 10 python benchmarks/bench_organs.py sensitivity --seed 0 --leaves 30   # k on a crowded plant
     nice -n 10 python benchmarks/bench_organs.py real-tomato    # the four days; time per epoch, peak memory
     nice -n 10 python benchmarks/bench_organs.py real-maize
 
@@ -42,15 +43,17 @@ FINE = {"voxel_size_m": 0.002, "normal_radius_m": 0.006, "graph_radius_m": 0.004
 MOTION = {"growth_fraction": 0.2, "turn_std_rad": 0.15, "elevation_std_rad": 0.1}
 
 
-def _sim(seed: int, epochs: int, motion: bool = False) -> Path:
+def _sim(seed: int, epochs: int, motion: bool = False, leaves: int | None = None) -> Path:
     from fruittrack.config import Config
     from fruittrack.simulation.plants import simulate_plants
 
-    sim = WORK / f"plants_s{seed}_e{epochs}{'_motion' if motion else ''}"
+    sim = WORK / f"plants_s{seed}_e{epochs}{'_motion' if motion else ''}{f'_l{leaves}' if leaves else ''}"
     if not (sim / f"epoch_{epochs - 1}" / "gt_leaves.csv").is_file():
         cfg = Config()
         for k, v in (MOTION if motion else {}).items():
             setattr(cfg.plant_simulation, k, v)
+        if leaves:
+            cfg.plant_simulation.leaves = leaves
         simulate_plants(sim, cfg, epochs=epochs, seed=seed, overwrite=True)
     return sim
 
@@ -94,7 +97,7 @@ def part_sim(entry: dict, motion: bool = False) -> None:
                     "max_area_error": max(r["max_area_error"] for r in rows)}
 
 
-def part_sensitivity(entry: dict, seeds: tuple) -> None:
+def part_sensitivity(entry: dict, seeds: tuple, leaves: int | None = None) -> None:
     """P/R, links and table errors against fh_k and graph_radius_m, one at a time around the defaults, on the
     true-frame clouds (gt_cloud.ply: the sweep is of the segmentation, not of the referencing)."""
     from fruittrack.config import Config
@@ -105,8 +108,10 @@ def part_sensitivity(entry: dict, seeds: tuple) -> None:
     grid = [("fh_k", k) for k in (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 256.0, 1024.0)]
     grid += [("graph_radius_m", r) for r in (0.005, 0.007, 0.012, 0.016)]
     rows = []
+    if leaves:  # a crowded plant, whose leaves touch: the under-segmenting side of k
+        grid = [g for g in grid if g[0] == "fh_k"]
     for seed in seeds:
-        sim = _sim(seed, 3)
+        sim = _sim(seed, 3, leaves=leaves)
         for name, value in grid:
             c = Config()
             setattr(c.organs, name, value)
@@ -114,7 +119,7 @@ def part_sensitivity(entry: dict, seeds: tuple) -> None:
             t = time.perf_counter()
             run_organs([sim / f"epoch_{k}" / "gt_cloud.ply" for k in range(2)], out, c, overwrite=True)
             ev = evaluate_simulated(sim, out)
-            rows.append({"seed": seed, "fh_k": c.organs.fh_k, "graph_radius_m": c.organs.graph_radius_m,
+            rows.append({"seed": seed, "leaves": leaves or c.plant_simulation.leaves, "fh_k": c.organs.fh_k, "graph_radius_m": c.organs.graph_radius_m,
                          "seconds": round(time.perf_counter() - t, 1), **_scores(ev)})
             print(rows[-1], flush=True)
     entry["sensitivity"] = {"defaults": {"fh_k": d.fh_k, "graph_radius_m": d.graph_radius_m,
@@ -158,20 +163,21 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("part", choices=("sim", "motion", "sensitivity", "real-tomato", "real-maize"))
     ap.add_argument("--seed", type=int, default=0, help="sensitivity: the simulated plant")
+    ap.add_argument("--leaves", type=int, default=None, help="sensitivity: leaves of the simulated plant")
     a = ap.parse_args()
     entry: dict = {"command": "nice -n 10 python benchmarks/bench_organs.py " + " ".join(sys.argv[1:])}
     t = time.perf_counter()
     if a.part in ("sim", "motion"):
         part_sim(entry, a.part == "motion")
     elif a.part == "sensitivity":
-        part_sensitivity(entry, (a.seed,))
+        part_sensitivity(entry, (a.seed,), a.leaves)
     else:
         part_real(entry, a.part.split("-", 1)[1])
     entry["seconds"] = round(time.perf_counter() - t, 1)
     record("organs", entry)
     md = RESULTS / "organs.md"
     text = md.read_text() if md.is_file() else "# organs benchmark (benchmarks/bench_organs.py)\n"
-    title = a.part + (f" --seed {a.seed}" if a.part == "sensitivity" else "")
+    title = " ".join(sys.argv[1:])
     head, sep, _ = text.partition(f"\n## {title}\n")
     tail = _.partition("\n## ")
     rest = ("\n## " + tail[2]) if tail[1] else ""

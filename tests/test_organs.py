@@ -52,6 +52,23 @@ def test_region_merging_joins_an_over_segmented_plane_but_not_two_leaves_at_an_a
     assert len(np.unique(merged)) == 2
 
 
+def test_a_leaf_hanging_below_the_ground_band_stays_whole():
+    rng = np.random.default_rng(1)
+    soil = _plane(50, [-0.1, -0.1, 0.0], [1, 0, 0], [0, 1, 0], 0.004)  # 20 x 20 cm, in the ground band
+    # a 16 x 8 cm leaf beyond the pot's edge, from 6 cm above the soil to 3 cm below it (30 deg down)
+    u = np.array([np.cos(0.52), 0.0, -np.sin(0.52)])
+    leaf = _plane(40, [0.12, -0.04, 0.06], u, [0, 1, 0], 0.004)
+    leaf = leaf[(leaf[:, 1] < 0.04)]
+    pts = np.concatenate([soil, leaf]) + rng.normal(0, 0.0003, (len(soil) + len(leaf), 3))
+    c = Config().organs
+    labels = segment(pts, SegmentationParams.from_config(c)).labels
+    lab_soil, lab_leaf = labels[:len(soil)], labels[len(soil):]
+    below = leaf[:, 2] < c.ground_height_m + c.ground_margin_m
+    assert below.sum() > 100  # the test's premise: part of the leaf lies in the band
+    assert (lab_soil == 0).all()  # the soil is the error class
+    assert len(np.unique(lab_leaf)) == 1 and lab_leaf[0] > 0  # one organ, its part in the band included
+
+
 def test_douglas_peucker_known_answer():
     tent = np.array([[0, 0], [1, 1], [2, 0]], float)  # apex 1.0 from the chord
     assert douglas_peucker(tent, 0.5).tolist() == [0, 1, 2]
