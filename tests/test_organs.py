@@ -133,6 +133,24 @@ def test_simulated_plant_segmentation_and_linking(small_plants, tmp_path):
 
 
 @pytest.mark.slow
+def test_links_survive_a_week_of_growth_and_turning(tmp_path):
+    """Leaves growing up to 20 % and turning 0.15 rad between epochs: >= 90 % of them keep their id (issue 18;
+    with max_dtw_cost_m 0.03 this plant kept 67 %)."""
+    from fruittrack.evaluation.organs import evaluate_simulated
+    from fruittrack.organs import run_organs
+    from fruittrack.simulation.plants import simulate_plants
+
+    cfg = Config()
+    cfg.plant_simulation.growth_fraction, cfg.plant_simulation.turn_std_rad = 0.2, 0.15
+    cfg.plant_simulation.elevation_std_rad = 0.1
+    epochs = simulate_plants(tmp_path / "sim", cfg, epochs=3, seed=1)
+    run_organs([p / "gt_cloud.ply" for p in epochs], tmp_path / "o", cfg)
+    ev = evaluate_simulated(tmp_path / "sim", tmp_path / "o")
+    assert [x["present"] for x in ev["links"]] == [12, 12]
+    assert min(x["accuracy"] for x in ev["links"]) >= 0.9
+
+
+@pytest.mark.slow
 def test_cli_end_to_end_with_survey_positions(small_plants, tmp_path):
     from fruittrack.cli import main
     from fruittrack.outputs import read_labelled_ply
