@@ -51,6 +51,23 @@ def test_region_merging_joins_an_over_segmented_plane_but_not_two_leaves_at_an_a
     assert len(np.unique(merged)) == 2
 
 
+def test_a_leaf_hanging_below_the_ground_band_stays_whole():
+    rng = np.random.default_rng(1)
+    soil = _plane(50, [-0.1, -0.1, 0.0], [1, 0, 0], [0, 1, 0], 0.004)  # 20 x 20 cm, in the ground band
+    # a 16 x 8 cm leaf beyond the pot's edge, from 6 cm above the soil to 3 cm below it (30 deg down)
+    u = np.array([np.cos(0.52), 0.0, -np.sin(0.52)])
+    leaf = _plane(40, [0.12, -0.04, 0.06], u, [0, 1, 0], 0.004)
+    leaf = leaf[(leaf[:, 1] < 0.04)]
+    pts = np.concatenate([soil, leaf]) + rng.normal(0, 0.0003, (len(soil) + len(leaf), 3))
+    c = Config().organs
+    labels = segment(pts, SegmentationParams.from_config(c)).labels
+    lab_soil, lab_leaf = labels[:len(soil)], labels[len(soil):]
+    below = leaf[:, 2] < c.ground_height_m + c.ground_margin_m
+    assert below.sum() > 100  # the test's premise: part of the leaf lies in the band
+    assert (lab_soil == 0).all()  # the soil is the error class
+    assert len(np.unique(lab_leaf)) == 1 and lab_leaf[0] > 0  # one organ, its part in the band included
+
+
 def test_douglas_peucker_known_answer():
     tent = np.array([[0, 0], [1, 1], [2, 0]], float)  # apex 1.0 from the chord
     assert douglas_peucker(tent, 0.5).tolist() == [0, 1, 2]
@@ -108,9 +125,28 @@ def test_simulated_plant_segmentation_and_linking(small_plants, tmp_path):
     ev = evaluate_simulated(epochs[0].parent, out)
     for e in ev["epochs"]:
         assert e["precision"] >= 0.9 and e["recall"] >= 0.9
-        # issue 18 asks for 10 % on fully visible leaves; measured up to 17 % on this small plant (not met yet)
-        assert e["table_leaves"] >= 6 and e["max_length_error"] < 0.25 and e["max_area_error"] < 0.25
-    assert ev["links"][0]["accuracy"] >= 0.9
+        # issue 18: lengths and areas within 10 % of the simulator's truth for fully visible leaves (measured
+        # up to 2.3 %; the lowest leaf hangs below the pot rim, into the ground band, and must stay whole)
+        assert e["table_leaves"] >= 6 and e["max_length_error"] < 0.10 and e["max_area_error"] < 0.10
+    assert ev["links"][0]["accuracy"] >= 0.9 and ev["links"][0]["present"] >= 6
+
+
+@pytest.mark.slow
+def test_links_survive_a_week_of_growth_and_turning(tmp_path):
+    """Leaves growing up to 20 % and turning 0.15 rad between epochs: >= 90 % of them keep their id (issue 18;
+    with max_dtw_cost_m 0.03 this plant kept 67 %)."""
+    from fruittrack.evaluation.organs import evaluate_simulated
+    from fruittrack.organs import run_organs
+    from fruittrack.simulation.plants import simulate_plants
+
+    cfg = Config()
+    cfg.plant_simulation.growth_fraction, cfg.plant_simulation.turn_std_rad = 0.2, 0.15
+    cfg.plant_simulation.elevation_std_rad = 0.1
+    epochs = simulate_plants(tmp_path / "sim", cfg, epochs=3, seed=1)
+    run_organs([p / "gt_cloud.ply" for p in epochs], tmp_path / "o", cfg)
+    ev = evaluate_simulated(tmp_path / "sim", tmp_path / "o")
+    assert [x["present"] for x in ev["links"]] == [12, 12]
+    assert min(x["accuracy"] for x in ev["links"]) >= 0.9
 
 
 @pytest.mark.slow
@@ -129,8 +165,17 @@ def test_cli_end_to_end_with_survey_positions(small_plants, tmp_path):
     assert len(ids) == len(gt) and instance_scores(ids, gt).recall >= 0.9
     import json
 
+    from fruittrack.evaluation.organs import evaluate_simulated
+
     ref = json.loads((out / "referencing.json").read_text())
     assert ref["epochs"][1]["temporal_icp"]["rmse_m"] < 0.005
+    ev = evaluate_simulated(epochs[0].parent, out)
+    # survey positions a cm and a degree off a priori land within 1.5 mm of their true place (measured 0.1-0.7 mm)
+    assert all(err < 1.5 for errs in ev["referencing_mm"] for err in errs)
+    assert len(ev["referencing_mm"][1]) == 3
+    for e in ev["epochs"]:  # from the merged positions, the table still within the issue's 10 %
+        assert e["table_leaves"] >= 6 and e["max_length_error"] < 0.10 and e["max_area_error"] < 0.10
+    assert ev["links"][0]["accuracy"] >= 0.9
     # bad input: one line naming the file, exit 1
     assert main(["organs", str(tmp_path / "nope.ply"), "--out", str(tmp_path / "x")]) == 1
 
