@@ -1,4 +1,6 @@
-"""Benchmark and acceptance experiment of ``fruittrack track-video`` (colour only; Santos 2025).
+"""Benchmark and acceptance experiment of ``fruittrack track-video`` (colour only; after the
+CoTracker fruit paper, "Multi-Fruit Tracking and 3-D Structure Recovery via CoTracker",
+whose text names no author or year).
 
 Speed (default): per-stage milliseconds per frame, frames/s at 640x480 (wall clock and CPU time of this process:
 on a shared machine the CPU figure is what 2 idle cores would give), peak memory, on a simulated row with the GT
@@ -86,7 +88,7 @@ def markdown(rows: list, speed_row: dict | None) -> str:
     lines = ["# track-video (colour only): acceptance experiment", "",
              f"Machine: {machine()['cpu']}, {machine()['cores']} cores (shared; load average "
              f"{os.getloadavg()[0]:.1f}). Simulated rows: 2 m, 150 frames, 640x480, seeds as listed. "
-             "Seed 004's Table 2 (Santos 2025, MOrangeT oranges, YOLOv5 boxes): HOTA 47.5 on average, count error "
+             "Table 2 of the CoTracker fruit paper (MOrangeT oranges, YOLOv5 boxes): HOTA 47.5 on average, count error "
              "11.3 % (all sequences).", "",
              "| row | boxes | method | HOTA | DetA | AssA | IDF1 | count (pred/GT) | count error | ATE / path |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]

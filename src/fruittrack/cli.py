@@ -313,7 +313,7 @@ def export_cmd(seq: Path, out: Path, overwrite: bool, cfg) -> None:
 def track_video_cmd(seq: Path, out: Path, det_path, model, boxes, method, params, scale_from, overwrite: bool,
                     cfg) -> None:
     """Fruit tracks, camera poses and 3D fruit landmarks from colour frames SEQ (folder with rgb/ and params.yaml,
-    or a video file) and per-frame boxes (Santos 2025)."""
+    or a video file) and per-frame boxes (after the CoTracker fruit paper)."""
     from .errors import ConfigError
     from .monocular.pipeline import run_track_video
 

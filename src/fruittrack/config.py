@@ -634,8 +634,9 @@ class MultipassConfig:
 
 @dataclass
 class MonocularConfig:
-    """``fruittrack track-video``: fruit tracks and 3D fruit positions from colour frames alone (Santos 2025,
-    multi-fruit tracking with CoTracker: point tracks in short windows drive both the MOT and the SfM)."""
+    """``fruittrack track-video``: fruit tracks and 3D fruit positions from colour frames alone, after the paper
+    "Multi-Fruit Tracking and 3-D Structure Recovery via CoTracker" (its text names no author or year): point tracks
+    in short windows drive both the multi-object tracking and the SfM."""
 
     # sfm: the windowed point-track loop with structure from motion; iou / centers2d: the 2D baselines of
     # tracking.py on the same boxes (previous-frame matching), for comparison.

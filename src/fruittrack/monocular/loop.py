@@ -1,4 +1,4 @@
-"""The windowed track-query loop (Santos 2025, Sec. 2.4-2.8 and Fig. 1): fruit tracks
+"""The windowed track-query loop (the CoTracker fruit paper, Sec. 2.4-2.8 and Fig. 1): fruit tracks
 (multi-object tracking of the detected boxes) and structure from motion from the same point tracks.
 
 Per window of T frames (consecutive windows share one frame, so the first frame of a window always has a pose):

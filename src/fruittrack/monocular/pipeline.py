@@ -1,5 +1,6 @@
 """``run_track_video``: colour frames + per-frame boxes -> fruit tracks, camera poses and 3D fruit landmarks
-(Santos 2025), written atomically into one output folder."""
+(the CoTracker fruit paper,
+"Multi-Fruit Tracking and 3-D Structure Recovery via CoTracker"), written atomically into one output folder."""
 
 from __future__ import annotations
 

@@ -1,8 +1,8 @@
 """Point trackers behind one interface: a window of T grey frames, queries ``(t, x, y)``, tracks out.
 
-The interface is CoTracker's (Karaev et al. 2024) as used for fruit tracking by Santos 2025 (Multi-fruit
-tracking and 3-D structure recovery via CoTracker, Sec. 2.3): the tracker receives the T
-frames of a short window and an ``(N,3)`` query array of rows ``(t, x, y)`` (a point seen at ``(x, y)`` in window
+The interface is CoTracker's (Karaev et al. 2024) as used for fruit tracking by the CoTracker fruit paper
+("Multi-Fruit Tracking and 3-D Structure Recovery via CoTracker", no author or year given; Sec. 2.3):
+the tracker receives the T frames of a short window and an ``(N,3)`` query array of rows ``(t, x, y)`` (a point seen at ``(x, y)`` in window
 frame ``t``) and returns the ``(T,N,2)`` positions of every point in every window frame with a ``(T,N)`` visibility
 flag. A learned tracker exported to ONNX fits the same two calls (``set_window``, ``track``).
 

@@ -1,5 +1,5 @@
 """Structure from motion for a calibrated monocular camera: two-view initialisation, resection (PnP),
-triangulation and bundle adjustment (Santos 2025, Sec. 2.5.1, 2.6 and 2.7; Hartley and
+triangulation and bundle adjustment (the CoTracker fruit paper, Sec. 2.5.1, 2.6 and 2.7; Hartley and
 Zisserman 2004, chapters 9-12 and 18).
 
 Poses are ``T_cam_from_world (4,4)``; points ``X_world (N,3)``; pixels ``(N,2)``; ``K (3,3)`` the pinhole matrix.
