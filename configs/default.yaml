@@ -270,14 +270,15 @@ monocular:
   init_min_parallax_px: 30.0
   min_triangulation_angle_deg: 3.0
   triangulation_max_error_px: 3.0
-  ba_interval_windows: 1
+  ba_interval_windows: 2
   ba_local_windows: 3
   ba_loss: huber
   ba_loss_scale_px: 2.0
   ba_max_evaluations: 15
-  ba_final_max_evaluations: 50
+  ba_final_max_evaluations: 20
   reidentify: true
   merge_fragments: true
+  fruit_sigma_box_fraction: 0.1
   scale_from: none
   scale_value_m: null
   fps: null

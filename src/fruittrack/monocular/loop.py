@@ -55,6 +55,9 @@ class Landmark:
     obs: dict = field(default_factory=dict)  # frame -> (2,) pixel observation used by the SfM
     boxes: dict = field(default_factory=dict)  # frame -> (4,) xyxy (fruit landmarks)
     scores: dict = field(default_factory=dict)  # frame -> detection score
+    # X of a fruit that only a box-sized tolerance explains (see _triangulate): used to re-identify and join
+    # fruits, never to estimate poses.
+    loose: bool = False
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,7 @@ class LoopParams:
     ba_final_max_evaluations: int
     reidentify: bool
     merge_fragments: bool
+    fruit_sigma_box_fraction: float
     seed: int = 0
 
 
@@ -246,6 +250,15 @@ class WindowedSfM:
             with self._time("bundle_adjustment"):
                 self._local_ba()
 
+    def _sigma_px(self, lm: Landmark, f: int) -> float:
+        """Noise of one observation: ~1 px for a tracked corner; for a fruit, a fraction of its box (the box centre
+        or a point on the fruit's surface stands for the fruit's centre, and a partly occluded fruit's box centre
+        moves over the fruit by up to half the box)."""
+        b = lm.boxes.get(f) if lm.fruit else None
+        if b is None:
+            return 1.0
+        return max(1.0, self.p.fruit_sigma_box_fraction * float(np.hypot(b[2] - b[0], b[3] - b[1])))
+
     # ------------------------------------------------------------------ association (Sec. 2.5, 2.6)
 
     def _associate(self, frames: list[int], tracks: dict) -> None:
@@ -352,7 +365,7 @@ class WindowedSfM:
             ids |= set(tracks)
         for lid in sorted(ids):
             lm = self.landmarks[lid]
-            if lm.X is None:
+            if lm.X is None or lm.loose:
                 continue
             if f in lm.obs:
                 X.append(lm.X)
@@ -420,23 +433,52 @@ class WindowedSfM:
             if len(fs) < 2:
                 continue
             Ts = [self.poses[f] for f in fs]
-            px = np.array([lm.obs[f] for f in fs])
-            X = sfm.triangulate(self.K, Ts, px)
-            if not np.isfinite(X).all():
+            X = sfm.triangulate(self.K, Ts, np.array([lm.obs[f] for f in fs]))
+            if np.isfinite(X).all():
+                err, z = self._reprojection(X, fs, lm)
+                angle = sfm.ray_angle_deg(Ts, X)
+                if (z > 0).all() and err.max() < thr and angle >= self.p.min_triangulation_angle_deg:
+                    lm.X = X  # explained to the pixel: one of the SfM's landmarks
+                    continue
+            if not lm.fruit:
+                continue
+            lim = thr * np.array([self._sigma_px(lm, f) for f in fs])
+            use = np.ones(len(fs), bool)
+            # DLT on the observations, then again on those it explains (a fruit's box centre that an occluder moved
+            # leaves the set); accepted when every remaining one is explained, in front of the cameras, and the
+            # rays span the minimum angle.
+            for _ in range(2):
+                Ts = [self.poses[f] for f, u in zip(fs, use) if u]
+                px = np.array([lm.obs[f] for f, u in zip(fs, use) if u])
+                X = sfm.triangulate(self.K, Ts, px)
+                if not np.isfinite(X).all():
+                    break
+                err, z = self._reprojection(X, fs, lm)
+                good = (err < lim) & (z > 0)
+                if good.sum() < 2 or np.array_equal(good, use):
+                    break
+                use = good
+            else:
+                continue
+            if not np.isfinite(X).all() or not np.array_equal(good, use) or good.sum() < 2:
                 continue
             if sfm.ray_angle_deg(Ts, X) < self.p.min_triangulation_angle_deg:
                 continue
-            errs, ok = [], True
-            for T, x in zip(Ts, px):
-                uv, z = sfm.project_points(self.K, T, X[None])
-                ok &= bool(z[0] > 0)
-                errs.append(float(np.linalg.norm(uv[0] - x)))
-            if ok and max(errs) < thr:
-                lm.X = X
+            lm.X, lm.loose = X, True
+
+    def _reprojection(self, X: np.ndarray, fs: list, lm: Landmark) -> tuple[np.ndarray, np.ndarray]:
+        """Reprojection errors (px) and depths of one point in the posed frames ``fs``."""
+        R = np.array([self.poses[f][:3, :3] for f in fs])
+        t = np.array([self.poses[f][:3, 3] for f in fs])
+        Xc = R @ X + t
+        z = Xc[:, 2]
+        zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
+        uv = np.stack([self.K[0, 0] * Xc[:, 0] / zs + self.K[0, 2], self.K[1, 1] * Xc[:, 1] / zs + self.K[1, 2]], 1)
+        return np.linalg.norm(uv - np.array([lm.obs[f] for f in fs]), axis=1), z
 
     def _ba(self, free_frames: set, max_eval: int) -> None:
         ids = sorted(set().union(*(self.frame_obs.get(f, set()) for f in free_frames)))
-        lms = [self.landmarks[i] for i in ids if self.landmarks[i].X is not None]
+        lms = [self.landmarks[i] for i in ids if self.landmarks[i].X is not None and not self.landmarks[i].loose]
         if not lms:
             return
         frames = sorted({f for lm in lms for f in lm.obs if f in self.poses})
@@ -504,6 +546,10 @@ class WindowedSfM:
             self._triangulate()
             a = self.init_pair[0]
             self._ba(set(self.poses) - {a}, self.p.ba_final_max_evaluations)
+            for lm in self.landmarks.values():  # loose fruit points again from the final poses
+                if lm.loose:
+                    lm.X, lm.loose = None, False
+            self._triangulate()
         with self._time("association"):
             if self.p.merge_fragments:
                 self._merge_fragments()
