@@ -270,7 +270,7 @@ monocular:
   init_min_parallax_px: 30.0
   min_triangulation_angle_deg: 3.0
   triangulation_max_error_px: 3.0
-  ba_interval_windows: 2
+  ba_interval_windows: 1
   ba_local_windows: 3
   ba_loss: huber
   ba_loss_scale_px: 2.0

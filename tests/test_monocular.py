@@ -211,3 +211,32 @@ def test_box_mot_ignores_predictions_on_fruits_of_the_row_behind(tmp_path):
     data = mot_mod.mot_data_from_arrays(gts, preds, sims)
     h = mot_mod.hota(data)
     assert h.deta == pytest.approx(1.0) and h.assa == pytest.approx(0.5)  # two halves of one GT track
+
+
+def test_a_fruit_seen_through_leaves_gets_a_loose_point_near_its_centre_that_never_moves_the_poses():
+    """Box centres of a partly occluded fruit miss its centre by up to a third of the box: the pixel-strict test
+    rejects them, the box-relative one keeps a point for re-identification, and resection does not use it."""
+    from fruittrack.config import Config
+    from fruittrack.monocular.loop import WindowedSfM
+    from fruittrack.monocular.pipeline import loop_params
+
+    rng = np.random.default_rng(3)
+    poses, _ = _scene(n_cams=10)
+    st = WindowedSfM(K, 640, 480, None, loop_params(Config()))
+    st.poses = {f: T for f, T in enumerate(poses)}
+    X_true = np.array([0.6, 0.1, 2.0])
+    lm = st._new_landmark(True)
+    for f, T in enumerate(poses):
+        uv = sfm.project_points(K, T, X_true[None])[0][0]
+        half = 600 * 0.04 / 2.0 * 2  # a 4 cm fruit at 2 m: 24 px box
+        shift = rng.uniform(-1, 1, 2) * (0.3 * 2 * half if f in (2, 5, 7) else 1.0)  # three frames half hidden
+        st._add_obs(lm, f, uv + shift)
+        lm.boxes[f] = np.r_[uv - half, uv + half]
+    st._triangulate()
+    assert lm.X is not None and lm.loose
+    assert np.linalg.norm(lm.X - X_true) < 0.03 * np.linalg.norm(X_true)
+    # Bundle adjustment leaves it out: nothing to adjust, the poses stay as they were.
+    st.init_pair = (0, 9)
+    before = {f: T.copy() for f, T in st.poses.items()}
+    st._ba(set(range(1, 10)), 5)
+    assert all(np.array_equal(st.poses[f], before[f]) for f in before) and st.ba_runs == 0

@@ -687,10 +687,10 @@ class MonocularConfig:
     min_triangulation_angle_deg: float = 3.0
     triangulation_max_error_px: float = 3.0
     # Bundle adjustment over the last ba_local_windows windows every ba_interval_windows windows, and over everything
-    # at the end (Sec. 2.7 optimises whenever landmarks are added). Every second window with 3 windows each still
-    # adjusts every frame at least once before it leaves the sliding window, at half the cost (150-frame simulated
-    # row: ATE 0.87 % of the path against 1.9 % every window).
-    ba_interval_windows: int = 2
+    # at the end (Sec. 2.7 optimises whenever landmarks are added: every window). Every second window halves the
+    # cost, and with GT boxes gave the better ATE, but with the emulator's boxes resection lost itself (69 of 150
+    # frames without a pose; 101 with 2 windows each): kept at every window, 3 windows.
+    ba_interval_windows: int = 1
     ba_local_windows: int = 3
     # Robust loss (scipy least_squares) with its scale in pixels: residuals up to ~2 px are the tracking and
     # box-centre noise (YOLO boxes jitter by a few px), larger ones are down-weighted.
@@ -698,7 +698,7 @@ class MonocularConfig:
     ba_loss_scale_px: float = 2.0
     ba_max_evaluations: int = 15
     # The final pass starts from locally adjusted windows and only spreads their corrections: a fixed budget of 20
-    # evaluations (50 gave the same ATE, 0.86 %, at 1.2x the time).
+    # evaluations (50 gave the same ATE on a simulated row, 0.86 %, at 1.2x the time).
     ba_final_max_evaluations: int = 20
     # Give a box to a triangulated landmark whose projection falls inside it (keeps ids through occlusions).
     reidentify: bool = True
