@@ -58,6 +58,7 @@ class Landmark:
     # X of a fruit that only a box-sized tolerance explains (see _triangulate): used to re-identify and join
     # fruits, never to estimate poses.
     loose: bool = False
+    tried: int = 0  # posed observations at the last failed triangulation (retried only when it gains one)
 
 
 @dataclass(frozen=True)
@@ -419,7 +420,8 @@ class WindowedSfM:
             self.init_ref = frames[-1]
 
     def _triangulate(self, recent: set | None = None) -> None:
-        """Landmarks observed in the ``recent`` frames (all when None) that have no 3D point yet."""
+        """Landmarks observed in the ``recent`` frames (all, and retrying every one, when None) that have no 3D
+        point yet."""
         thr = self.p.triangulation_max_error_px
         if recent is None:
             ids = sorted(self.landmarks)
@@ -430,8 +432,9 @@ class WindowedSfM:
             if lm.X is not None:
                 continue
             fs = [f for f in lm.obs if f in self.poses]
-            if len(fs) < 2:
+            if len(fs) < 2 or (recent is not None and len(fs) == lm.tried):
                 continue
+            lm.tried = len(fs)
             Ts = [self.poses[f] for f in fs]
             X = sfm.triangulate(self.K, Ts, np.array([lm.obs[f] for f in fs]))
             if np.isfinite(X).all():
@@ -556,13 +559,14 @@ class WindowedSfM:
         return self._result()
 
     def _merge_fragments(self) -> None:
-        """Join fruit landmarks of one fruit: B into A when they are never in boxes of the same frame and A's 3D
-        point projects into B's boxes in at least 80 % of B's posed frames (a scale-free test)."""
+        """Join fruit landmarks of one fruit: B into A when they are never in boxes of the same frame, A came first,
+        and each one's 3D point projects, in the median of the other's frames, within the circle around the other's
+        box (half its diagonal from its centre; a scale-free test: the fruit's centre lies on the fruit). B without
+        a point is judged by A's projection alone. The closest such A takes B."""
         fruits = sorted((lm for lm in self.landmarks.values() if lm.fruit and lm.boxes), key=lambda l: min(l.boxes))
         joined = 0
         for lm_b in fruits[::-1]:
-            fb = sorted(f for f in lm_b.boxes if f in self.poses)
-            if not fb:
+            if not any(f in self.poses for f in lm_b.boxes):
                 continue
             first_b = min(lm_b.boxes)
             frames_b = set(lm_b.boxes)
@@ -570,14 +574,11 @@ class WindowedSfM:
                     and not (frames_b & set(a.boxes))]
             if not cand:
                 continue
-            X = np.array([a.X for a in cand])
-            inside = np.zeros(len(cand))
-            for f in fb:
-                uv, z = sfm.project_points(self.K, self.poses[f], X)
-                x1, y1, x2, y2 = lm_b.boxes[f]
-                inside += (z > 0) & (uv[:, 0] >= x1) & (uv[:, 0] <= x2) & (uv[:, 1] >= y1) & (uv[:, 1] <= y2)
-            k = int(np.argmax(inside))
-            if inside[k] / len(fb) >= 0.8:
+            score = self._box_distances(np.array([a.X for a in cand]), lm_b)
+            if lm_b.X is not None:
+                score = np.maximum(score, [self._box_distances(lm_b.X[None], a)[0] for a in cand])
+            k = int(np.argmin(score))
+            if score[k] <= 0.5:
                 best = cand[k]
                 best.boxes.update(lm_b.boxes)
                 best.scores.update(lm_b.scores)
@@ -589,6 +590,25 @@ class WindowedSfM:
                 lm_b.boxes, lm_b.scores = {}, {}
                 joined += 1
         self.stats["fragments_joined"] = joined
+
+    def _box_distances(self, X: np.ndarray, lm: Landmark) -> np.ndarray:
+        """``X (C,3)`` -> ``(C,)``: median over ``lm``'s posed frames of |projection - box centre| / box diagonal
+        (inf behind the camera)."""
+        fs = [f for f in lm.boxes if f in self.poses]
+        if not fs:
+            return np.full(len(X), np.inf)
+        B = np.array([lm.boxes[f] for f in fs])
+        R = np.array([self.poses[f][:3, :3] for f in fs])
+        t = np.array([self.poses[f][:3, 3] for f in fs])
+        Xc = np.einsum("fij,cj->cfi", R, X) + t[None]  # (C,F,3)
+        z = Xc[..., 2]
+        zs = np.where(z > 1e-9, z, 1e-9)
+        uv = np.stack([self.K[0, 0] * Xc[..., 0] / zs + self.K[0, 2], self.K[1, 1] * Xc[..., 1] / zs + self.K[1, 2]],
+                      axis=-1)
+        c = np.stack([(B[:, 0] + B[:, 2]) / 2, (B[:, 1] + B[:, 3]) / 2], axis=1)
+        diag = np.maximum(np.hypot(B[:, 2] - B[:, 0], B[:, 3] - B[:, 1]), 1.0)
+        d = np.where(z > 0, np.linalg.norm(uv - c[None], axis=2) / diag[None], np.inf)
+        return np.median(d, axis=1)
 
     def _result(self) -> "VideoResult":
         frames = self.frames_seen

@@ -226,9 +226,11 @@ def bundle_adjust(K: np.ndarray, poses: np.ndarray, points: np.ndarray, cam_idx:
     cslot = slot[cam_idx]
     freeobs = cslot >= 0
 
-    def jac(x):
-        from scipy.sparse import csr_matrix
+    from scipy.sparse import csr_matrix
 
+    structure: dict = {}  # the sparsity pattern is the same at every call: built once, then only the values move
+
+    def jac(x):
         R, t, X = unpack(x)
         RX = np.einsum("mij,mj->mi", R[cam_idx], X[pt_idx])
         Xc = RX + t[cam_idx]
@@ -244,19 +246,21 @@ def bundle_adjust(K: np.ndarray, poses: np.ndarray, points: np.ndarray, cam_idx:
         skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = RX[:, 2], -RX[:, 1], RX[:, 0]
         d_rot = -dp @ skew  # (M,2,3)
         d_pt = dp @ R[cam_idx]  # (M,2,3)
+        first = not structure
         rows_l, cols_l, vals_l = [], [], []
-        r2 = (np.arange(M) * 2)[:, None] + np.arange(2)[None, :]  # (M,2)
+        r2 = (np.arange(M) * 2)[:, None] + np.arange(2)[None, :] if first else None  # (M,2)
         fm = np.flatnonzero(freeobs)
         if len(fm):
-            c6 = 6 * cslot[fm]
-            blk = np.concatenate([d_rot[fm], dp[fm]], axis=2)  # (m,2,6)
-            rows_l.append(np.repeat(r2[fm][:, :, None], 6, axis=2).ravel())
-            cols_l.append(np.broadcast_to((c6[:, None] + np.arange(6))[:, None, :], blk.shape).ravel())
-            vals_l.append(blk.ravel())
-        p3 = nc + 3 * pt_idx
-        rows_l.append(np.repeat(r2[:, :, None], 3, axis=2).ravel())
-        cols_l.append(np.broadcast_to((p3[:, None] + np.arange(3))[:, None, :], d_pt.shape).ravel())
+            vals_l.append(np.concatenate([d_rot[fm], dp[fm]], axis=2).ravel())  # (m,2,6)
+            if first:
+                c6 = 6 * cslot[fm]
+                rows_l.append(np.repeat(r2[fm][:, :, None], 6, axis=2).ravel())
+                cols_l.append(np.broadcast_to((c6[:, None] + np.arange(6))[:, None, :], (len(fm), 2, 6)).ravel())
         vals_l.append(d_pt.ravel())
+        if first:
+            p3 = nc + 3 * pt_idx
+            rows_l.append(np.repeat(r2[:, :, None], 3, axis=2).ravel())
+            cols_l.append(np.broadcast_to((p3[:, None] + np.arange(3))[:, None, :], d_pt.shape).ravel())
         if scale_anchor is not None:
             c0, c1, _ = scale_anchor
             base = residuals(x)[-1]
@@ -269,8 +273,15 @@ def bundle_adjust(K: np.ndarray, poses: np.ndarray, points: np.ndarray, cam_idx:
                     rows_l.append(np.array([2 * M]))
                     cols_l.append(np.array([6 * slot[c] + k]))
                     vals_l.append(np.array([(residuals(xk)[-1] - base) / 1e-7]))
-        return csr_matrix((np.concatenate(vals_l), (np.concatenate(rows_l), np.concatenate(cols_l))),
-                          shape=(n_res, n_par))
+        vals = np.concatenate(vals_l)
+        if first:
+            rows, cols = np.concatenate(rows_l), np.concatenate(cols_l)
+            J = csr_matrix((np.arange(1, len(vals) + 1, dtype=np.float64), (rows, cols)), shape=(n_res, n_par))
+            structure["perm"] = J.data.astype(np.int64) - 1  # csr slot -> entry (no entry repeats a slot)
+            structure["J"] = J
+        J = structure["J"].copy()
+        J.data = vals[structure["perm"]]
+        return J
 
     x0 = np.concatenate([np.zeros(nc), points.ravel()])
     r0 = residuals(x0)[: 2 * M]
