@@ -84,10 +84,13 @@ def acceptance(seeds: list, tum_too: bool = True) -> list:
     return rows
 
 
-def markdown(rows: list, speed_row: dict | None) -> str:
+def markdown(rows: list, speed_row: dict | None, mach: dict | None = None) -> str:
+    mach = mach or machine()
     lines = ["# track-video (colour only): acceptance experiment", "",
-             f"Machine: {machine()['cpu']}, {machine()['cores']} cores (shared; load average "
-             f"{os.getloadavg()[0]:.1f}). Simulated rows: 2 m, 150 frames, 640x480, seeds as listed. "
+             "Command: `nice -n 10 .venv/bin/python benchmarks/bench_track_video.py --acceptance --seeds 0 1` "
+             f"(commit {mach.get('commit', '?')}, {mach.get('date', '?')}), then `--report` for this file.", "",
+             f"Machine: {mach['cpu']}, {mach['cores']} cores (shared with other jobs; load average "
+             f"{os.getloadavg()[0]:.1f} when written). Simulated rows: 2 m, 150 frames, 640x480, seeds as listed. "
              "Table 2 of the CoTracker fruit paper (MOrangeT oranges, YOLOv5 boxes): HOTA 47.5 on average, count error "
              "11.3 % (all sequences).", "",
              "| row | boxes | method | HOTA | DetA | AssA | IDF1 | count (pred/GT) | count error | ATE / path |",
@@ -118,13 +121,14 @@ def main() -> None:
     a = ap.parse_args()
     if a.report:
         data = json.loads((RESULTS / "track_video.json").read_text())
-        rows, sp = {}, None
+        rows, sp, mach = {}, None, None
         for e in data:
             for r in e.get("acceptance", []):
                 rows[(r.get("sequence"), r["seed"], r["boxes"], r["method"])] = r
+                mach = e.get("machine")
             sp = e.get("speed") or sp
         order = sorted(rows, key=lambda k: (k[0] is not None, k[1] if k[1] is not None else -1, k[2], k[3]))
-        (RESULTS / "track_video.md").write_text(markdown([rows[k] for k in order], sp))
+        (RESULTS / "track_video.md").write_text(markdown([rows[k] for k in order], sp, mach))
         return
     entry = {}
     if not a.no_speed:

@@ -228,7 +228,7 @@ def test_a_fruit_seen_through_leaves_gets_a_loose_point_near_its_centre_that_nev
     lm = st._new_landmark(True)
     for f, T in enumerate(poses):
         uv = sfm.project_points(K, T, X_true[None])[0][0]
-        half = 600 * 0.04 / 2.0 * 2  # a 4 cm fruit at 2 m: 24 px box
+        half = 600 * 0.08 / 2.0 / 2  # an 8 cm orange at 2 m: a 24 px box
         shift = rng.uniform(-1, 1, 2) * (0.3 * 2 * half if f in (2, 5, 7) else 1.0)  # three frames half hidden
         st._add_obs(lm, f, uv + shift)
         lm.boxes[f] = np.r_[uv - half, uv + half]
@@ -240,3 +240,34 @@ def test_a_fruit_seen_through_leaves_gets_a_loose_point_near_its_centre_that_nev
     before = {f: T.copy() for f, T in st.poses.items()}
     st._ba(set(range(1, 10)), 5)
     assert all(np.array_equal(st.poses[f], before[f]) for f in before) and st.ba_runs == 0
+
+
+def test_fragments_of_one_fruit_are_joined_and_a_neighbour_one_box_away_is_not():
+    from fruittrack.config import Config
+    from fruittrack.monocular.loop import WindowedSfM
+    from fruittrack.monocular.pipeline import loop_params
+
+    poses, _ = _scene(n_cams=12)
+    st = WindowedSfM(K, 640, 480, None, loop_params(Config()))
+    st.poses = {f: T for f, T in enumerate(poses)}
+    half = 600 * 0.04 / 2.0 / 2  # a 4 cm fruit at 2 m: a 12 px box
+
+    def fragment(X_point, X_boxes, frames, bias_px=0.0):
+        lm = st._new_landmark(True)
+        lm.X = np.asarray(X_point, float)
+        for f in frames:
+            uv = sfm.project_points(K, poses[f], np.asarray(X_boxes, float)[None])[0][0] + bias_px
+            lm.boxes[f] = np.r_[uv - half, uv + half]
+            lm.scores[f] = 1.0
+        return lm
+
+    fruit = np.array([0.6, 0.1, 2.0])
+    a = fragment(fruit, fruit, range(0, 5))
+    # The same fruit after an occlusion: its point 2 cm off (depth error of a box-centre triangulation), boxes
+    # shifted by 3 px (the visible part changed).
+    b = fragment(fruit + [0.0, 0.0, 0.02], fruit, range(7, 12), bias_px=3.0)
+    # A neighbour 4 cm beside it (one fruit diameter: boxes touching), seen only later.
+    c = fragment(fruit + [0.04, 0.0, 0.0], fruit + [0.04, 0.0, 0.0], range(8, 12))
+    st._merge_fragments()
+    assert set(a.boxes) == set(range(0, 5)) | set(range(7, 12)) and not b.boxes
+    assert set(c.boxes) == set(range(8, 12)) and st.stats["fragments_joined"] == 1

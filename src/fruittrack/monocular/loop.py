@@ -58,7 +58,7 @@ class Landmark:
     # X of a fruit that only a box-sized tolerance explains (see _triangulate): used to re-identify and join
     # fruits, never to estimate poses.
     loose: bool = False
-    tried: int = 0  # posed observations at the last failed triangulation (retried only when it gains one)
+    tried: int = 0  # posed observations at the last failed loose triangulation (retried when it gains one)
 
 
 @dataclass(frozen=True)
@@ -420,8 +420,7 @@ class WindowedSfM:
             self.init_ref = frames[-1]
 
     def _triangulate(self, recent: set | None = None) -> None:
-        """Landmarks observed in the ``recent`` frames (all, and retrying every one, when None) that have no 3D
-        point yet."""
+        """Landmarks observed in the ``recent`` frames (all when None) that have no 3D point yet."""
         thr = self.p.triangulation_max_error_px
         if recent is None:
             ids = sorted(self.landmarks)
@@ -432,9 +431,8 @@ class WindowedSfM:
             if lm.X is not None:
                 continue
             fs = [f for f in lm.obs if f in self.poses]
-            if len(fs) < 2 or (recent is not None and len(fs) == lm.tried):
+            if len(fs) < 2:
                 continue
-            lm.tried = len(fs)
             Ts = [self.poses[f] for f in fs]
             X = sfm.triangulate(self.K, Ts, np.array([lm.obs[f] for f in fs]))
             if np.isfinite(X).all():
@@ -443,17 +441,17 @@ class WindowedSfM:
                 if (z > 0).all() and err.max() < thr and angle >= self.p.min_triangulation_angle_deg:
                     lm.X = X  # explained to the pixel: one of the SfM's landmarks
                     continue
-            if not lm.fruit:
+            if not lm.fruit or (recent is not None and len(fs) == lm.tried):
                 continue
+            lm.tried = len(fs)
             lim = thr * np.array([self._sigma_px(lm, f) for f in fs])
             use = np.ones(len(fs), bool)
             # DLT on the observations, then again on those it explains (a fruit's box centre that an occluder moved
             # leaves the set); accepted when every remaining one is explained, in front of the cameras, and the
             # rays span the minimum angle.
-            for _ in range(2):
+            for _ in range(5):
                 Ts = [self.poses[f] for f, u in zip(fs, use) if u]
-                px = np.array([lm.obs[f] for f, u in zip(fs, use) if u])
-                X = sfm.triangulate(self.K, Ts, px)
+                X = sfm.triangulate(self.K, Ts, np.array([lm.obs[f] for f, u in zip(fs, use) if u]))
                 if not np.isfinite(X).all():
                     break
                 err, z = self._reprojection(X, fs, lm)
@@ -461,9 +459,7 @@ class WindowedSfM:
                 if good.sum() < 2 or np.array_equal(good, use):
                     break
                 use = good
-            else:
-                continue
-            if not np.isfinite(X).all() or not np.array_equal(good, use) or good.sum() < 2:
+            if not np.isfinite(X).all() or good.sum() < 2 or (good & ~use).any() or (use & ~good).any():
                 continue
             if sfm.ray_angle_deg(Ts, X) < self.p.min_triangulation_angle_deg:
                 continue
