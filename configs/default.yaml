@@ -279,6 +279,7 @@ monocular:
   reidentify: true
   merge_fragments: true
   fruit_sigma_box_fraction: 0.1
+  fruits_carry_poses: true
   scale_from: none
   scale_value_m: null
   fps: null

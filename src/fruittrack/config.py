@@ -710,6 +710,10 @@ class MonocularConfig:
     # Corner tracks count 1 px. Bundle adjustment weighs each residual by 1/sigma; triangulation accepts
     # triangulation_max_error_px sigmas.
     fruit_sigma_box_fraction: float = 0.1
+    # Fruit landmarks (those a point explains to the pixel) enter resection and bundle adjustment beside the corners
+    # (the method's SfM has only fruits; without corners they always do). Off, simulated row seed 0 with the
+    # emulator's boxes lost 91 of 150 poses; on, none.
+    fruits_carry_poses: bool = True
     # Scale of the reconstruction: none (arbitrary units: the initialisation baseline is 1), camera_height_m (the
     # camera's height above the dominant plane of generic points below it), distance_m (the camera's path length
     # over the video), depth_first_frame (the median ratio of the first frame's depth image to the landmark depths).

@@ -85,6 +85,7 @@ class LoopParams:
     reidentify: bool
     merge_fragments: bool
     fruit_sigma_box_fraction: float
+    fruits_carry_poses: bool
     seed: int = 0
 
 
@@ -251,6 +252,11 @@ class WindowedSfM:
             with self._time("bundle_adjustment"):
                 self._local_ba()
 
+    def _carries_poses(self, lm: Landmark) -> bool:
+        """Resection and bundle adjustment use corners and, unless ``fruits_carry_poses`` is off (it is needed
+        without corners), the fruits whose point explains their observations to the pixel (not the loose ones)."""
+        return not lm.fruit or (not lm.loose and (self.p.fruits_carry_poses or self.p.generic_points == 0))
+
     def _sigma_px(self, lm: Landmark, f: int) -> float:
         """Noise of one observation: ~1 px for a tracked corner; for a fruit, a fraction of its box (the box centre
         or a point on the fruit's surface stands for the fruit's centre, and a partly occluded fruit's box centre
@@ -366,7 +372,7 @@ class WindowedSfM:
             ids |= set(tracks)
         for lid in sorted(ids):
             lm = self.landmarks[lid]
-            if lm.X is None or lm.loose:
+            if lm.X is None or not self._carries_poses(lm):
                 continue
             if f in lm.obs:
                 X.append(lm.X)
@@ -477,7 +483,7 @@ class WindowedSfM:
 
     def _ba(self, free_frames: set, max_eval: int) -> None:
         ids = sorted(set().union(*(self.frame_obs.get(f, set()) for f in free_frames)))
-        lms = [self.landmarks[i] for i in ids if self.landmarks[i].X is not None and not self.landmarks[i].loose]
+        lms = [lm for lm in (self.landmarks[i] for i in ids) if lm.X is not None and self._carries_poses(lm)]
         if not lms:
             return
         frames = sorted({f for lm in lms for f in lm.obs if f in self.poses})
