@@ -1,6 +1,4 @@
-"""Benchmark and acceptance experiment of ``fruittrack track-video`` (colour only; after the
-CoTracker fruit paper, "Multi-Fruit Tracking and 3-D Structure Recovery via CoTracker",
-whose text names no author or year).
+"""Benchmark and acceptance experiment of ``fruittrack track-video`` (colour only; the CoTracker fruit-tracking paper).
 
 Speed (default): per-stage milliseconds per frame, frames/s at 640x480 (wall clock and CPU time of this process:
 on a shared machine the CPU figure is what 2 idle cores would give), peak memory, on a simulated row with the GT
@@ -91,8 +89,8 @@ def markdown(rows: list, speed_row: dict | None, mach: dict | None = None) -> st
              f"(commit {mach.get('commit', '?')}, {mach.get('date', '?')}), then `--report` for this file.", "",
              f"Machine: {mach['cpu']}, {mach['cores']} cores (shared with other jobs; load average "
              f"{os.getloadavg()[0]:.1f} when written). Simulated rows: 2 m, 150 frames, 640x480, seeds as listed. "
-             "Table 2 of the CoTracker fruit paper (MOrangeT oranges, YOLOv5 boxes): HOTA 47.5 on average, count error "
-             "11.3 % (all sequences).", "",
+             "Table 2 of the CoTracker fruit-tracking paper (MOrangeT oranges, YOLOv5 boxes): HOTA 47.5 on average, "
+             "count error 11.3 % (all sequences).", "",
              "| row | boxes | method | HOTA | DetA | AssA | IDF1 | count (pred/GT) | count error | ATE / path |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:

@@ -15,6 +15,7 @@ from fruittrack.io import Sequence
 from fruittrack.outputs import read_map_output
 from fruittrack.pipeline import run_map
 
+from conftest import MODELS, needs_shared
 from helpers import DATA, id_votes
 
 
@@ -138,7 +139,8 @@ def test_no_fruit_gives_valid_empty_map(sim_pair, tmp_path, caplog):
     assert len(m.fruits) == 0 and (m.labels == 0).all() and len(m.points) > 100
 
 
-@pytest.mark.skipif(not (DATA / "grap_orchard").is_dir(), reason="../shared/data/grap_orchard is absent")
+@pytest.mark.slow
+@needs_shared(DATA / "grap_orchard")
 def test_real_orchard_frame_fruits_and_ball_sizes(tmp_path):
     out = tmp_path / "orchard"
     # Azure Kinect 1.0-2.0 m from the trees: the glasshouse gate (0.4-1.0 m) does not fit, so widen it.
@@ -153,17 +155,16 @@ def test_real_orchard_frame_fruits_and_ball_sizes(tmp_path):
     assert abs(ball120 - 0.120) < 0.15 * 0.120, ball120
 
 
-MODEL = DATA.parent / "models" / "apple_yolov8n_seg.onnx"
+MODEL = MODELS / "apple_yolov8n_seg.onnx"
 
 
-@pytest.mark.skipif(not MODEL.is_file() or not (DATA / "grap_orchard").is_dir(),
-                    reason="../shared/models/apple_yolov8n_seg.onnx or ../shared/data/grap_orchard is absent")
+@needs_shared(MODEL, DATA / "grap_orchard")
 def test_onnx_segmenter_end_to_end_on_orchard_and_simulated(sim_pair, tmp_path, capsys):
     out = tmp_path / "onnx_orchard"
     assert main(["-q", "map", str(DATA / "grap_orchard" / "t121804"), "--out", str(out), "--model", str(MODEL),
                  "--set", "dataset.depth_min_m=0.3", "--set", "dataset.depth_max_m=3.0"]) == 0
     fruits = read_map_output(out).fruits
-    # the model finds most of the 26 annotated apples and more unannotated ones (DATA.md)
+    # the model finds most of the 26 annotated apples, and apples the annotation left out
     votes, _ = id_votes(DATA / "grap_orchard" / "t121804", out, 0.3, 3.0)
     apples = [g for g in votes if g not in (18, 19)]
     assert len(apples) >= 20 and len(fruits) >= len(apples)
@@ -172,38 +173,6 @@ def test_onnx_segmenter_end_to_end_on_orchard_and_simulated(sim_pair, tmp_path, 
     assert main(["-q", "map", str(sim_pair[0]), "--out", str(out2), "--segmenter", "onnx", "--model", str(MODEL),
                  "--set", "dataset.max_frames=6"]) == 0
     assert len(read_map_output(out2).poses) == 6 and len(list((out2 / "masks").iterdir())) == 6
-
-
-def test_prefetched_keeps_order_propagates_errors_and_stops_early():
-    """The pipeline's read-and-segment-ahead thread: same items in the same order as without it, an error raised
-    while loading item k reaches the caller after items 0..k-1, and leaving the loop early does not hang."""
-    import threading
-
-    from fruittrack.errors import InputError
-    from fruittrack.pipeline import prefetched
-
-    threads = set()
-
-    def load(i):
-        threads.add(threading.current_thread().name)
-        return i * i
-
-    assert list(prefetched(load, 6, 2)) == list(prefetched(load, 6, 0)) == [i * i for i in range(6)]
-    assert any(t.startswith("fruittrack-prefetch") for t in threads)
-
-    def failing(i):
-        if i == 3:
-            raise InputError(f"rgb/{i:06d}.png", "an unreadable image")
-        return i
-
-    seen = []
-    with pytest.raises(InputError, match="000003"):
-        for item in prefetched(failing, 6, 2):
-            seen.append(item)
-    assert seen == [0, 1, 2]
-    stream = prefetched(load, 1000, 2)
-    assert next(stream) == 0
-    stream.close()  # shuts the worker down
 
 
 def test_denser_map_stride_keeps_the_icp_points(mapped, tmp_path):

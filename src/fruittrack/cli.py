@@ -1,4 +1,8 @@
-"""Command line: adapts arguments, owns logging, progress bars and the closing summary; the one error boundary."""
+"""Command line: adapts arguments, owns logging, progress bars and the closing summary; the one error boundary.
+
+Why one long module: it is every command's argument list and nothing else (no logic beyond adapting arguments and
+the one error boundary).
+"""
 
 from __future__ import annotations
 
@@ -12,11 +16,6 @@ import click
 from .errors import FruittrackError
 
 log = logging.getLogger("fruittrack")
-
-
-class Context:
-    def __init__(self, debug: bool):
-        self.debug = debug
 
 
 _BARS: list = []  # open progress bars: cleared before a log record or an error line is written
@@ -153,7 +152,6 @@ def progress(desc: str, quiet: bool = False):
 def cli(ctx: click.Context, verbose: int, quiet: int, debug: bool) -> None:
     """fruittrack: consistent 3D fruit instance maps from RGB-D sessions of crop rows, across sessions."""
     _setup_logging(verbose + (1 if debug else 0), quiet)
-    ctx.obj = Context(debug)
     ctx.meta["quiet"] = quiet > 0
 
 
@@ -187,7 +185,7 @@ def config_cmd(cfg) -> None:
 @click.option("--frames", type=click.IntRange(min=1), default=None,
               help="Frames per session (default: the whole row at simulation.speed_mps).")
 @click.option("--regime", type=click.Choice(["easy", "hard"]), default=None,
-              help="Displacement preset between sessions: easy ~3 cm, hard ~17 cm (seed 000 Table V).")
+              help="Displacement preset between sessions: easy ~3 cm, hard ~17 cm (Lobefaro et al. 2025, Table V).")
 @click.option("--scene", type=click.Choice(["default", "random", "independent", "far_wall", "no_back_row",
                                             "other_row"]), default="default", show_default=True,
               help="Scene variant; random draws leaves, rows, floor, pipes, spacing, camera, speed, fps and start "
@@ -313,7 +311,7 @@ def export_cmd(seq: Path, out: Path, overwrite: bool, cfg) -> None:
 def track_video_cmd(seq: Path, out: Path, det_path, model, boxes, method, params, scale_from, overwrite: bool,
                     cfg) -> None:
     """Fruit tracks, camera poses and 3D fruit landmarks from colour frames SEQ (folder with rgb/ and params.yaml,
-    or a video file) and per-frame boxes (after the CoTracker fruit paper)."""
+    or a video file) and per-frame boxes (the CoTracker fruit-tracking paper)."""
     from .errors import ConfigError
     from .monocular.pipeline import run_track_video
 
@@ -359,7 +357,7 @@ def track_video_cmd(seq: Path, out: Path, det_path, model, boxes, method, params
 @click.option("--overwrite", is_flag=True, help="Replace the eval folder if it exists.")
 @config_options
 def eval_cmd(gt: Path, pred: Path, ref_gt, ref_pred, out, overwrite: bool, cfg) -> None:
-    """Evaluate a run against ground truth with the metrics of seed 000 and of MOT benchmarks."""
+    """Evaluate a run against ground truth with the metrics of Lobefaro et al. 2025 and of MOT benchmarks."""
     from .evaluation import run_eval
     from .safety import check_output_location
 
@@ -422,7 +420,7 @@ def simulate_field_cmd(out: Path, drive: str, seed: int, drift_m, overwrite: boo
 @config_options
 def count_cmd(seq: Path, out: Path, input_kind: str, segmenter, model, poses, lidar_map, lidar_poses, pose_format,
               pose_times, calib, camera, image_times, boxes, per_pass: bool, overwrite: bool, cfg) -> None:
-    """Count the fruits of a (multi-pass) drive and map their density (Lee et al. 2025)."""
+    """Count the fruits of a (multi-pass) drive and map their density (Lee et al.)."""
     from .counting.run import LidarInputs, run_count
 
     _apply_shortcuts(cfg, segmenter, model, poses)
@@ -449,7 +447,7 @@ def count_cmd(seq: Path, out: Path, input_kind: str, segmenter, model, poses, li
 @click.option("--overwrite", is_flag=True, help="Replace the eval folder if it exists.")
 @config_options
 def eval_count_cmd(gt: Path, pred: Path, out, overwrite: bool, cfg) -> None:
-    """Counting metrics of Lee et al. 2025 (count error, misses, false positives, double counts by cause, density
+    """Counting metrics of Lee et al. (count error, misses, false positives, double counts by cause, density
     MAE per cell) of a count/map output against a simulate-field ground truth."""
     from .evaluation.counting import run_eval_count
 

@@ -2,8 +2,11 @@
 
 Defaults live here, in code, with units in the names. A YAML file overrides them (``--config FILE``) and
 ``--set section.key=value`` flags override the file. Only factories read this object: components take plain typed
-arguments. Where a default comes from seed 000 or its reference code it says so; see docs in README for how a user
-should set the thresholds that matter.
+arguments. Where a default comes from Lobefaro et al. 2025 or the authors' code it says so; see docs in README for
+how a user should set the thresholds that matter.
+
+Why one long module: every default and range check of every stage lives in this one schema, on purpose, and about
+half of it is the comments that say how to set each value.
 """
 
 from __future__ import annotations
@@ -57,10 +60,10 @@ NonNegInt = Annotated[int, Range(0, None)]  # >= 0
 
 @dataclass
 class DatasetConfig:
-    # Sec. III-A/B: only the current row is of interest; the reference config keeps depth in (0.4, 1.0) m.
+    # Sec. III-A/B: only the current row is of interest; the authors' code's config keeps depth in (0.4, 1.0) m.
     depth_min_m: NonNeg = 0.4
     depth_max_m: Pos = 1.0
-    # Every 8th pixel row and column, as the reference's paper config (config/default.yaml, image_stride 8).
+    # Every 8th pixel row and column, as the authors' code's paper config (config/default.yaml, image_stride 8).
     image_stride: PosInt = 8
     # Move the stride grid's origin every frame (R2 sequence over the stride cell; geometry.stride_offset). Off
     # (the authors' fixed grid): since each voxel keeps a random point, not the first in pixel order, the fixed grid
@@ -68,12 +71,13 @@ class DatasetConfig:
     # and with depth-weighted residuals on random simulated rows it drifted 1.2-3.3x more (benchmarks/results/
     # odometry_scenes.md).
     stride_jitter: bool = False
-    # None: take depth_scale from params.yaml, else 1000 (millimetres), as the reference.
+    # None: take depth_scale from params.yaml, else 1000 (millimetres), as the authors' code.
     depth_scale: Optional[Pos] = None
     # -1: all frames.
     max_frames: Annotated[int, Range(-1, None)] = -1
-    # Synthetic depth corruption for robustness studies (seed 000 Table VI): Gaussian noise, then a fraction of
-    # pixels set invalid; noisy values are clipped to [0, max depth] as in the reference. Seeded by ``seed``.
+    # Synthetic depth corruption for robustness studies (Lobefaro et al. 2025, Table VI): Gaussian noise, then a
+    # fraction of pixels set invalid; noisy values are clipped to [0, max depth] as in the authors' code. Seeded by
+    # ``seed``.
     noise_sigma_m: NonNeg = 0.0
     noise_invalid_fraction: Annotated[float, Range(0, 1, hi_open=True)] = 0.0
     # Frames read and segmented ahead in a background thread while the current one is registered and mapped
@@ -86,7 +90,7 @@ class OnnxConfig:
     """Ultralytics YOLO segmentation/detection model exported to ONNX (see docs/onnx.md)."""
 
     model_path: Optional[str] = None
-    # A detection needs score > conf_threshold. The reference code hard-codes 0.5; Ultralytics' predict default is
+    # A detection needs score > conf_threshold. The authors' code hard-codes 0.5; Ultralytics' predict default is
     # 0.25 (more, less certain fruits). On the orchard frame 0.5 finds 25 of the 26 annotated apples, 0.25 all 26.
     conf_threshold: Fraction = 0.5
     # NMS: a box overlapping a higher-scoring box of the same class by IoU > this is dropped (Ultralytics: 0.7).
@@ -94,16 +98,16 @@ class OnnxConfig:
     max_det: PosInt = 300
     # onnxruntime intra-op threads (0: all cores).
     threads: NonNegInt = 2
-    # Class names to keep; empty keeps every class (the reference keeps every detection).
+    # Class names to keep; empty keeps every class (the authors' code keeps every detection).
     classes: list = field(default_factory=list)
-    # polygon: Ultralytics' masks.xy polygons filled at the image resolution (what the reference code uses);
+    # polygon: Ultralytics' masks.xy polygons filled at the image resolution (what the authors' code uses);
     # input: its mask bitmaps (masks.data) resized to the image; native: its retina_masks=True path.
     mask_mode: Literal["polygon", "input", "native"] = "polygon"
 
 
 @dataclass
 class EmulatorConfig:
-    """Ground truth degraded to a YOLO-like detector (seed 000 Table III: precision ~0.9, recall ~0.5)."""
+    """Ground truth degraded to a YOLO-like detector (Lobefaro et al. 2025, Table III: precision ~0.9, recall ~0.5)."""
 
     recall: Fraction = 0.5
     # ~0.8 blobs per frame gives precision ~0.9 on the simulated rows (about 15 detectable fruits per frame)
@@ -156,33 +160,32 @@ class OdometryConfig:
     # "icp": frame-to-local-map ICP (Sec. III-A); "given": poses.txt of the sequence (mapping-only mode).
     mode: Literal["icp", "given"] = "icp"
     # point_to_point: the paper's / KISS-ICP's residual. point_to_plane (default): the same ICP with the residual
-    # along the map point's normal (map points without a planar neighbourhood keep point-to-point); on the simulated
-    # glasshouse row at stride 8 it cuts the drift from ~6 % to ~0.3-0.5 % of the distance (see the odometry package).
+    # along the map point's normal (map points without a planar neighbourhood keep point-to-point); it cuts the drift
+    # several-fold on the simulated glasshouse row (measured: docs/defaults.md).
     residual: Literal["point_to_plane", "point_to_point"] = "point_to_plane"
     # Depth range of the points the ICP of `map` uses: (dataset.depth_min_m, max(dataset.depth_max_m, this)). The
     # fruit gate (dataset.depth_max_m) keeps the current row's fruits; registration wants more: a heading error
     # shows as parallax between near and far structure, and within 0.4-1.0 m of a row the scene is nearly one
-    # surface, so a sideways translation and a small turn look alike. On the simulated 6 m rows (camera 0.6 m from
-    # the plants, the next row at 1.6 m) 1.0 m gives 1.8-2.2 % drift, 2.0 m 0.4-0.8 %. Set it to where the sensor
-    # still measures static structure (next row, floor, pipes) to ~1-2 cm; set it to dataset.depth_max_m for a
-    # close-up scene with nothing static behind it. What the ICP registers beyond the fruit gate is saved with the
-    # map (map.npz far_points): `associate` registers against it; on a reference without it (older outputs, or
-    # this set to the fruit gate) `associate` uses the fruit gate only, as current points without a reference
-    # counterpart would lock in the start offset.
+    # surface, so a sideways translation and a small turn look alike (2.0 m against 1.0 m on simulated rows:
+    # docs/defaults.md). Set it to where the sensor still measures static structure (next row, floor, pipes) to
+    # ~1-2 cm; set it to dataset.depth_max_m for a close-up scene with nothing static behind it. What the ICP
+    # registers beyond the fruit gate is saved with the map (map.npz far_points): `associate` registers against it;
+    # on a reference without it (older outputs, or this set to the fruit gate) `associate` uses the fruit gate only,
+    # as current points without a reference counterpart would lock in the start offset.
     depth_max_m: Pos = 2.0
     # Pixel stride of the points the ICP registers (at least dataset.image_stride; a denser map stride keeps this
-    # one for the ICP). The ICP thins the frame to 1-3 cm voxels anyway: at 8 (the reference's paper setting) a 1 cm
+    # one for the ICP). The ICP thins the frame to 1-3 cm voxels anyway: at 8 (the authors' paper setting) a 1 cm
     # voxel still gets a pixel up to ~0.8 m, and denser pixels cost time without improving the pose.
     image_stride: PosInt = 8
-    # None: the reference's rule on the ICP's depth range, voxel_size = depth_max / 100 (0.02 m at 2 m), frame
-    # downsampling 1.5 voxels (the reference at depth_max 1.0 m: 0.01 / 0.015).
+    # None: the authors' code's rule on the ICP's depth range, voxel_size = depth_max / 100 (0.02 m at 2 m), frame
+    # downsampling 1.5 voxels (the authors' code at depth_max 1.0 m: 0.01 / 0.015).
     voxel_size_m: Optional[Pos] = None
     frame_voxel_size_m: Optional[Pos] = None
     max_points_per_voxel: PosInt = 5
-    # Reference: local_map_size = 3 * depth_max.
+    # The authors' code: local_map_size = 3 * depth_max.
     local_map_radius_m: Pos = 3.0
     # KISS-ICP adaptive threshold sigma (correspondences up to 3 sigma, robust kernel of scale sigma). The
-    # reference's values (initial 2.0 m, min_motion 0.01 m) are LiDAR-scale: at glasshouse speed almost no model
+    # authors' code's values (initial 2.0 m, min_motion 0.01 m) are LiDAR-scale: at glasshouse speed almost no model
     # error exceeds 1 cm, so sigma stays ~2 m and nothing is ever rejected. Scaled to a 1 m depth range instead (the
     # initial value is the uncertainty of the first guesses: the first motion, the start offset of a later session):
     initial_threshold_m: Pos = 0.05
@@ -203,9 +206,8 @@ class OdometryConfig:
     # light, stereo and ToF cameras lose precision with the square of the range; Kinect: ~1.5 mm at 1 m, 2.5 cm at
     # 4 m, Khoshelham and Elberink 2012); set the two from the sensor's datasheet (only their ratio matters). The
     # far points (the next row, a wall) carry the parallax that tells a turn from a sideways move, but their noise
-    # and sparse normals bias the turn when they weigh as much as the near ones: on random simulated rows with a
-    # next row within the ICP range the weights cut the worst drift from 4.9 % to 1.2 %, and on TUM fr1/xyz they
-    # lower the RPE (4.8 -> 4.1 mm). Off: every residual weighs the same (KISS-ICP, the authors' code).
+    # and sparse normals bias the turn when they weigh as much as the near ones (measured on random simulated rows
+    # and TUM fr1/xyz: docs/defaults.md). Off: every residual weighs the same (KISS-ICP, the authors' code).
     depth_weighting: bool = True
     depth_noise_base_m: NonNeg = 0.001
     depth_noise_quadratic_per_m: NonNeg = 0.0015
@@ -215,27 +217,27 @@ class OdometryConfig:
     min_eigen_ratio: Annotated[float, Range(0, 1, hi_open=True)] = 0.002
     # Register only the points the previous frame had in its image and depth range. The rest is ground the map
     # has not seen: its nearest map points lie on the map's border, behind it, and pull the estimate back along
-    # the motion, more so the more the camera moves per frame (random rows at 6 frames/s, 4-6 cm per frame:
-    # end-point drift 0.9-1.2 % -> 0.5-0.8 %). Everything is still integrated. Ignored while a reference map is
-    # registered against (it covers that ground too).
+    # the motion, more so the more the camera moves per frame (measured: docs/defaults.md). Everything is still
+    # integrated. Ignored while a reference map is registered against (it covers that ground too).
     seen_points_only: bool = True
 
 
 @dataclass
 class TrackingConfig:
-    # centers3d: 3D nearest neighbour (seed 000); centers2d / iou: the paper's 2D baselines (Table III).
+    # centers3d: 3D nearest neighbour (Lobefaro et al. 2025); centers2d / iou: the paper's 2D baselines (Table III).
     method: Literal["centers3d", "centers2d", "iou"] = "centers3d"
-    # Reference: instance_centers_th = 0.005 m^2 on squared distance, i.e. 0.0707 m.
+    # The authors' code: instance_centers_th = 0.005 m^2 on squared distance, i.e. 0.0707 m.
     gate_m: Pos = 0.0707
     # surface: the box-centre pixel's 3D point, as the paper (it lies on the fruit's visible skin); center: that
     # point pushed one estimated radius further along the viewing ray, i.e. the fruit's centre for a round fruit,
     # which does not depend on where the fruit was seen from.
     centroid: Literal["surface", "center"] = "center"
-    # overwrite: the stored centroid is replaced by the newest (Sec. III-B, Fig. 3); cma: running mean (seed 002 Eq. 7).
+    # overwrite: the stored centroid is replaced by the newest (Sec. III-B, Fig. 3); cma: running mean (Lee et al.,
+    # Eq. 7).
     update: Literal["overwrite", "cma"] = "overwrite"
-    # Reference centers2d: squared pixel distance <= 300.
+    # The authors' code, centers2d: squared pixel distance <= 300.
     gate_px: Pos = 17.32
-    # Reference IoU method: box IoU >= 0.1.
+    # The authors' code, IoU method: box IoU >= 0.1.
     min_iou: Annotated[float, Range(0, 1, lo_open=True)] = 0.1
     # After the session, join tracks of one fruit seen in two stretches (centroids within gate_m, never seen in
     # the same frame), e.g. when it was hidden by a leaf and its centroid moved more than the gate meanwhile.
@@ -244,14 +246,14 @@ class TrackingConfig:
 
 @dataclass
 class MappingConfig:
-    # Voxel edge of the labelled map (reference: depth_max / 100).
+    # Voxel edge of the labelled map (the authors' code: depth_max / 100).
     voxel_size_m: Pos = 0.01
 
 
 @dataclass
 class AlignmentConfig:
     # Stable features (Sec. III-D): reference-map points in this band along the world up axis (plant bases, pots,
-    # pipes). The reference code uses z in [0.0, 1.2] m.
+    # pipes). The authors' code uses z in [0.0, 1.2] m.
     stable_min_m: float = 0.0
     stable_max_m: float = 1.2
     up_axis: Annotated[int, Range(0, 2)] = 2
@@ -303,7 +305,7 @@ class AlignmentConfig:
 
 @dataclass
 class AssociationConfig:
-    # Reference: instance_centers_th + 0.05 = 0.055 m^2 on squared distance, i.e. 0.2345 m.
+    # The authors' code: instance_centers_th + 0.05 = 0.055 m^2 on squared distance, i.e. 0.2345 m.
     ref_gate_m: Pos = 0.2345
     # hungarian: one-to-one assignment of whole tracks at the end of the session; greedy: the paper's per-frame rule.
     final_assignment: Literal["hungarian", "greedy"] = "hungarian"
@@ -311,11 +313,9 @@ class AssociationConfig:
     # Q3 + 3 IQR of the matched displacements (Tukey's far-out fence, about 4x the mean for gamma-like
     # displacements; Lobefaro et al. 2025, Table V: std ~ mean) are refused, so a young fruit that appeared near a
     # harvested green one (which the ripening order below cannot tell apart) does not inherit its id. It trades
-    # recall for precision, about evenly: on true fruit positions of 20 random rows at 3 cm mean displacement
-    # (benchmarks/association_ceiling.py) the worst precision goes from 93.6 to 95.6 % and the worst recall from
-    # 95.7 to 93.5 %; on a test row it cut a true pair that had moved 14.8 cm (fence 10.4 cm, 22 pairs). Off by
-    # default, as in the paper: real rows mix still and handled plants, whose far movers it would cut. At 17 cm
-    # mean the fence stays above ref_gate_m. Needs adaptive_min_pairs first pairs.
+    # recall for precision, about evenly (measured: docs/defaults.md), and can cut a true pair that moved more than
+    # the others. Off by default, as in the paper: real rows mix still and handled plants, whose far movers it would
+    # cut. At 17 cm mean the fence stays above ref_gate_m. Needs adaptive_min_pairs first pairs.
     adaptive_gate: bool = False
     adaptive_min_pairs: PosInt = 10
     # Fruits ripen (green -> yellow/orange -> red) and never turn back: a pair whose current colour is greener
@@ -325,9 +325,8 @@ class AssociationConfig:
     max_hue_regress_deg: Annotated[float, Range(0, 360)] = 30.0
     # Lowe's ratio test on the final pairs: a pair is kept only when its distance is below this times the distance
     # to the next candidate of either fruit; the others get new ids. 1 = off (the paper keeps every pair in the
-    # gate). Lower it when a wrong id costs more than a lost one (growth curves). On true fruit positions of 20
-    # random rows (benchmarks/association_ceiling.py), 0.5 takes the mean precision from 98.9 to 99.6 % at 3 cm
-    # mean displacement (recall 98.7 -> 87.4 %) and from 63.5 to 90.7 % at 17 cm (recall 56.6 -> 23.7 %).
+    # gate). Lower it when a wrong id costs more than a lost one (growth curves); what 0.5 trades is in
+    # docs/defaults.md.
     max_distance_ratio: Annotated[float, Range(0, 1, lo_open=True)] = 1.0
     # Between two visits a few days to weeks apart most fruits stay (the paper's rows: 80-90 %). When fewer than
     # this fraction of the fruits (of the smaller of the two sessions, each with at least min_fruits_to_judge)
@@ -339,9 +338,9 @@ class AssociationConfig:
 
 @dataclass
 class EvaluationConfig:
-    # Seed 000 Sec. IV-B: predicted and ground-truth instances match when sphere IoU > 0.25.
+    # Lobefaro et al. 2025, Sec. IV-B: predicted and ground-truth instances match when sphere IoU > 0.25.
     sphere_iou_threshold: Annotated[float, Range(0, 1, hi_open=True)] = 0.25
-    # Seed 002: a fruit counts once it was observed N_min = 3 times.
+    # Lee et al.: a fruit counts once it was observed N_min = 3 times.
     min_observations: NonNegInt = 3
     # TrackEval CLEAR / Identity similarity threshold.
     mot_threshold: Annotated[float, Range(0, 1, lo_open=True)] = 0.5
@@ -349,13 +348,13 @@ class EvaluationConfig:
     # MotChallenge2DBox) or of the masks themselves ("mask").
     mot_similarity: Literal["box", "mask"] = "box"
     # A second prediction on a GT fruit already matched in the same frame: "fp" counts it as a false positive
-    # (an extra instance); "ignore" drops it silently, as the reference code does.
+    # (an extra instance); "ignore" drops it silently, as the authors' code does.
     duplicate_predictions: Literal["fp", "ignore"] = "fp"
     # Table I: move the predicted maps into the GT world frame by the first poses (gt_0 * pred_0^-1, the reference
     # session's for both maps of a pair) before matching spheres; needs gt_poses.txt. Off: compare maps as stored.
     align_maps_first_pose: bool = True
-    # KITTI-style RPE: segment lengths along the GT path (the reference uses 1, 5, 10, 20 m on 34 m rows) and the
-    # step between segment starts in frames (reference: 10). Lengths longer than the path are left out.
+    # KITTI-style RPE: segment lengths along the GT path (the authors' code uses 1, 5, 10, 20 m on 34 m rows) and the
+    # step between segment starts in frames (the authors' code: 10). Lengths longer than the path are left out.
     rpe_segment_lengths_m: Annotated[list, Range(0, None, lo_open=True)] = field(
         default_factory=lambda: [1.0, 2.0, 5.0, 10.0, 20.0])
     rpe_step_frames: PosInt = 10
@@ -375,7 +374,7 @@ class SimulationConfig:
     the row of plants standing at y = camera_distance_m (the robot's left side).
     """
 
-    # --- the row (seed 000 Sec. IV-A: sweet peppers in a glasshouse)
+    # --- the row (Lobefaro et al. 2025, Sec. IV-A: sweet peppers in a glasshouse)
     row_length_m: Pos = 4.0
     plant_spacing_m: Pos = 0.4
     fruits_per_plant: NonNeg = 8.0
@@ -422,7 +421,7 @@ class SimulationConfig:
     depth_min_range_m: NonNeg = 0.2
     depth_max_range_m: Pos = 6.0
     color_noise_std: NonNeg = 3.0
-    # --- between sessions: mean fruit displacement (seed 000 Table V: ~3-5 cm easy, ~17 cm for row 4)
+    # --- between sessions: mean fruit displacement (Lobefaro et al. 2025, Table V: ~3-5 cm easy, ~17 cm for row 4)
     displacement_m: NonNeg = 0.03
     harvest_fraction: Fraction = 0.15
     new_fraction: Fraction = 0.15
@@ -523,7 +522,7 @@ class CheckConfig:
 
 @dataclass
 class CountingConfig:
-    """``fruittrack count``: fruit counting and density maps over multi-pass drives (Lee et al. 2025, Sec. 4).
+    """``fruittrack count``: fruit counting and density maps over multi-pass drives (Lee et al., Sec. 4).
 
     The association gate follows Lee et al.'s rule: d_th = 0.075 m for pears of 83.2-95.1 mm, i.e. just below the
     smallest fruit diameter, so two touching fruits never share an instance while a few centimetres of
@@ -553,9 +552,17 @@ class CountingConfig:
     # al. measured 0.085 m); 0 turns the merge off.
     merge_duplicates: bool = True
     max_drift_m: float = 0.10
-    # 0: two instances seen together in any frame are never merged. Above 0: they may share up to this fraction of
-    # the less observed one's frames (a false detection beside a fruit can take the fruit's instance for a frame).
-    merge_max_shared_fraction: float = 0.0
+    # Before the merge each pass is shifted onto the earlier ones by the displacement most of its fruits agree on
+    # (drift at a turn moves a whole pass). Passes come from SEQ/passes.txt, else from the poses: a new pass
+    # where the travel along the row turns back by more than pass_min_travel_m (above the robot's sway, below a
+    # row's length).
+    align_passes: bool = True
+    pass_min_travel_m: float = 0.5
+    # Two instances may share up to this fraction of the less observed one's frames and still be merged: a stray
+    # detection (a neighbour's, a false one) can open an instance beside a fruit in one frame, and that instance
+    # then takes the fruit's observations of a drifted pass. Two distinct neighbours are in view together in most
+    # of their frames. 0: never merge instances seen together.
+    merge_max_shared_fraction: float = 0.1
     # Input B (LiDAR map + boxes): keep the map points that project into the central part of each box holding
     # this fraction of its area (Lee et al. Sec. 4.1: the central 10 %). When none fall there, the whole box is
     # used; a box with no map point at all is dropped (counted in summary.json as unlocalised).
@@ -634,9 +641,8 @@ class MultipassConfig:
 
 @dataclass
 class MonocularConfig:
-    """``fruittrack track-video``: fruit tracks and 3D fruit positions from colour frames alone, after the paper
-    "Multi-Fruit Tracking and 3-D Structure Recovery via CoTracker" (its text names no author or year): point tracks
-    in short windows drive both the multi-object tracking and the SfM."""
+    """``fruittrack track-video``: fruit tracks and 3D fruit positions from colour frames alone (the
+    CoTracker fruit-tracking paper: point tracks in short windows drive both the MOT and the SfM)."""
 
     # sfm: the windowed point-track loop with structure from motion; iou / centers2d: the 2D baselines of
     # tracking.py on the same boxes (previous-frame matching), for comparison.
@@ -682,14 +688,13 @@ class MonocularConfig:
     init_min_points: int = 30
     init_min_parallax_px: float = 30.0
     # Triangulate a landmark once its rays span this angle and its largest reprojection error is below this. Depth
-    # error per pixel of noise ~ 1 / (f * angle): at f ~ 600 px, 3 deg gives ~3 % (1 deg: ~10 %, which let the
-    # scale drift by 7 % over 0.5 m on a simulated row; 3 deg: 0.9 %).
+    # error per pixel of noise ~ 1 / (f * angle): at f ~ 600 px, 3 deg gives ~3 % (1 deg: ~10 %; the scale drift
+    # each gave on a simulated row: docs/defaults.md).
     min_triangulation_angle_deg: float = 3.0
     triangulation_max_error_px: float = 3.0
     # Bundle adjustment over the last ba_local_windows windows every ba_interval_windows windows, and over everything
-    # at the end (Sec. 2.7 optimises whenever landmarks are added: every window). Every second window halves the
-    # cost, and with GT boxes gave the better ATE, but with the emulator's boxes resection lost itself (69 of 150
-    # frames without a pose; 101 with 2 windows each): kept at every window, 3 windows.
+    # at the end (Sec. 2.7 optimises whenever landmarks are added: every window). Sparser or smaller adjustments
+    # lost the poses on a simulated row (docs/defaults.md).
     ba_interval_windows: int = 1
     ba_local_windows: int = 3
     # Robust loss (scipy least_squares) with its scale in pixels: residuals up to ~2 px are the tracking and
@@ -697,22 +702,20 @@ class MonocularConfig:
     ba_loss: Literal["huber", "soft_l1", "cauchy", "linear"] = "huber"
     ba_loss_scale_px: float = 2.0
     ba_max_evaluations: int = 15
-    # The final pass starts from locally adjusted windows and only spreads their corrections: a fixed budget of 20
-    # evaluations (50 gave the same ATE on a simulated row, 0.86 %, at 1.2x the time).
+    # The final pass starts from locally adjusted windows and only spreads their corrections: a fixed budget.
     ba_final_max_evaluations: int = 20
     # Give a box to a triangulated landmark whose projection falls inside it (keeps ids through occlusions).
     reidentify: bool = True
-    # Join fruit landmarks of one fruit after the video (never in the same frame, one projects into the other's
-    # boxes in >= 80 % of its frames).
+    # Join fruit landmarks of one fruit after the video (never in boxes of the same frame, each one's point projects,
+    # in the median frame, within half a box diagonal of the other's box centre).
     merge_fragments: bool = True
     # Noise of a fruit observation (its tracked point or box centre standing for the fruit's centre) as a fraction of
     # its box diagonal: a leaf over part of the fruit moves the box centre by up to ~1/3 of the box, i.e. 3 sigma.
-    # Corner tracks count 1 px. Bundle adjustment weighs each residual by 1/sigma; triangulation accepts
-    # triangulation_max_error_px sigmas.
+    # A fruit no point explains to triangulation_max_error_px pixels gets a loose point within that many sigmas
+    # (for re-identification and joining, never for the poses).
     fruit_sigma_box_fraction: float = 0.1
     # Fruit landmarks (those a point explains to the pixel) enter resection and bundle adjustment beside the corners
-    # (the method's SfM has only fruits; without corners they always do). Off, simulated row seed 0 with the
-    # emulator's boxes lost 91 of 150 poses; on, none.
+    # (the method's SfM has only fruits; without corners they always do). Measured: docs/defaults.md.
     fruits_carry_poses: bool = True
     # Scale of the reconstruction: none (arbitrary units: the initialisation baseline is 1), camera_height_m (the
     # camera's height above the dominant plane of generic points below it), distance_m (the camera's path length
@@ -1022,18 +1025,16 @@ def resolve(cfg: Config, gate_only: bool = False) -> dict:
     """The values derived from the configuration, computed once by the functions that use them and recorded
     under ``derived:`` in ``config.yaml`` and ``summary.json``. ``gate_only``: an ``associate`` run on a
     reference without far points (the ICP registers within the fruit gate)."""
-    from .odometry import icp_depth_range_m, icp_voxel_sizes_m
-    from .pipeline import icp_stride
+    from .session import icp_input
 
     given = cfg.odometry.mode == "given"
     out: dict = {"odometry_mode": cfg.odometry.mode, "fruit_gate_m": [cfg.dataset.depth_min_m, cfg.dataset.depth_max_m],
                  "map_image_stride": cfg.dataset.image_stride, "map_voxel_size_m": cfg.mapping.voxel_size_m}
     if not given:
-        lo, hi = icp_depth_range_m(cfg, gate_only)
-        voxel, frame_voxel = icp_voxel_sizes_m(cfg, gate_only)
-        out.update({"icp_depth_range_m": [float(lo), float(hi)], "icp_voxel_size_m": float(voxel),
-                    "icp_frame_voxel_size_m": float(frame_voxel), "icp_image_stride": int(icp_stride(cfg)),
-                    "icp_gate_only": bool(gate_only)})
+        v = icp_input(cfg, gate_only)
+        out.update({"icp_depth_range_m": [float(v.depth_min_m), float(v.depth_max_m)],
+                    "icp_voxel_size_m": float(v.voxel_size_m), "icp_frame_voxel_size_m": float(v.frame_voxel_size_m),
+                    "icp_image_stride": int(v.image_stride), "icp_gate_only": bool(gate_only)})
     return out
 
 

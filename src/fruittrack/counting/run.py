@@ -1,7 +1,7 @@
 """``fruittrack count``: the confirmed fruit table, the total and the density grid of a (multi-pass) drive.
 
 Input A, an RGB-D sequence: the per-frame stages of ``map`` (segmenter, poses from ICP or ``poses.txt``, instance
-centroids in the world frame, :func:`fruittrack.pipeline.run_session`) feed the fruit database of Lee et al. 2025
+centroids in the world frame, :func:`fruittrack.session.run_session`) feed the fruit database of Lee et al.
 instead of the frame-to-frame tracker. Input B, Lee et al.'s LiDAR path: a point-cloud map, LiDAR poses with
 timestamps, the camera-from-LiDAR calibration and per-image boxes (a box file, or any segmenter on the images);
 each box's position comes from the map (:mod:`.frustum`). Both end in the same database, confirmation, duplicate
@@ -26,7 +26,7 @@ import numpy as np
 
 from ..config import Config, dump_yaml
 from ..errors import ConfigError, InputError
-from .database import CountResult, FruitDatabase, finish
+from .database import CountResult, FruitDatabase, finish, passes_from_positions
 
 log = logging.getLogger(__name__)
 
@@ -107,8 +107,21 @@ def read_passes(path: Optional[Path], n: int) -> Optional[np.ndarray]:
     return passes[:n]
 
 
+def _passes_for_merge(cfg: Config, passes: Optional[np.ndarray], camera_positions: np.ndarray) -> Optional[np.ndarray]:
+    """Pass per frame for the pass alignment before the merge: the passes file, else found in the poses."""
+    c = cfg.counting
+    if not (c.align_passes and c.merge_duplicates):
+        return None
+    if passes is not None:
+        return passes
+    found = passes_from_positions(camera_positions, c.pass_min_travel_m)
+    log.info("%d pass(es) found in the poses (turns back by more than %.2f m)", int(found.max()) + 1,
+             c.pass_min_travel_m)
+    return found
+
+
 class _DatabaseTracker:
-    """The fruit database behind the tracker interface of :func:`fruittrack.pipeline.run_session`."""
+    """The fruit database behind the tracker interface of :func:`fruittrack.session.run_session`."""
 
     def __init__(self, db: FruitDatabase, passes: Optional[np.ndarray], per_pass: bool):
         self.db, self.passes, self.per_pass = db, passes, per_pass
@@ -176,7 +189,8 @@ def run_count(seq_dir: Path, out: Path, cfg: Config, overwrite: bool = False, pr
 
 def _run_rgbd(seq_dir: Path, out: Path, cfg: Config, overwrite: bool, progress: Progress) -> dict:
     from ..io import atomic_output_dir, format_kitti_poses
-    from ..pipeline import _open_sequence, _relabel_outputs, check_run_outputs, run_session
+    from ..pipeline import _open_sequence, check_run_outputs, relabel_outputs
+    from ..session import make_pose_source, run_session
 
     check_run_outputs(out, cfg, overwrite, ("the input sequence SEQ", seq_dir))
     seq = _open_sequence(seq_dir, cfg)
@@ -187,10 +201,12 @@ def _run_rgbd(seq_dir: Path, out: Path, cfg: Config, overwrite: bool, progress: 
     tracker = _DatabaseTracker(FruitDatabase(c.resolved_gate_m()), passes, c.scope == "per_pass")
     t0 = time.perf_counter()
     with atomic_output_dir(out, overwrite) as stage:
-        run = run_session(seq, stage / "masks", cfg, tracker, np.eye(4), progress=progress)
+        poses = make_pose_source(cfg, seq, np.eye(4))
+        run = run_session(seq, stage / "masks", cfg, tracker, poses, progress=progress)
         res = finish(tracker.db.instances(), c.min_observations, merge_radius_m(cfg), c.merge_max_shared_fraction,
-                     c.confirm_max_gap_frames)
-        _relabel_outputs(run, res.final_id_of(), seq, stage / "masks")
+                     c.confirm_max_gap_frames, _passes_for_merge(cfg, passes, run.poses[:, :3, 3]),
+                     c.resolved_gate_m())
+        relabel_outputs(run, res.final_id_of(), seq, stage / "masks")
         (stage / "poses.txt").write_text(format_kitti_poses(run.poses))
         points = run.voxel_map.extract()[0]
         extra = {"input": "rgbd", "odometry": cfg.odometry.mode, "odometry_failures": run.odometry_failures,
@@ -318,7 +334,8 @@ def _run_lidar(inp: LidarInputs, out: Path, cfg: Config, overwrite: bool, progre
             log.warning("%s: %d of %d images lie outside the pose stream by more than %.2f s; skipped",
                         inp.image_times_path, skipped, len(stems), c.max_time_gap_s)
         res = finish(tracker.db.instances(), c.min_observations, merge_radius_m(cfg), c.merge_max_shared_fraction,
-                     c.confirm_max_gap_frames)
+                     c.confirm_max_gap_frames, _passes_for_merge(cfg, passes, np.where(ok[:, None], T_wl[:, :3, 3], np.nan)),
+                     c.resolved_gate_m())
         extra = {"input": "lidar", "images": len(stems), "images_without_pose": skipped, "boxes": n_boxes,
                  "boxes_localised_center": hows[HOW_CENTER], "boxes_localised_whole_box": hows[HOW_BOX],
                  "boxes_unlocalised": hows[HOW_NONE], "boxes_outside_depth_gate": hows[HOW_GATED],

@@ -1,5 +1,5 @@
 """HOTA, CLEAR-MOT and Identity metrics on per-frame instances, computed as TrackEval 1.3.0 computes them
-(``trackeval/metrics/{hota,clear,identity}.py``; formats_and_metrics.md Sec. 2), plus the MOTChallenge export and a
+(``trackeval/metrics/{hota,clear,identity}.py``), plus the MOTChallenge export and a
 runner of TrackEval itself on the exported files.
 
 The implementation is our own numpy/scipy code but follows TrackEval step by step, including its order of
@@ -15,6 +15,9 @@ it neither breaks a track (no Frag) nor clears the continuity bonus of the previ
 > 0.8 (py-motmetrics uses >= 0.8).
 
 Similarity: ``"box"`` = IoU of the masks' bounding boxes (TrackEval's ``MotChallenge2DBox``), ``"mask"`` = mask IoU.
+
+Why one long module: the three metric families share TrackEval's matching step and are kept side by side so that
+each stays comparable, line by line, with TrackEval's own code.
 """
 
 from __future__ import annotations

@@ -1,6 +1,5 @@
 """``run_track_video``: colour frames + per-frame boxes -> fruit tracks, camera poses and 3D fruit landmarks
-(the CoTracker fruit paper,
-"Multi-Fruit Tracking and 3-D Structure Recovery via CoTracker"), written atomically into one output folder."""
+(the CoTracker fruit-tracking paper), written atomically into one output folder."""
 
 from __future__ import annotations
 
@@ -139,7 +138,8 @@ def run_track_video(seq: Path, out: Path, cfg: Config, overwrite: bool = False,
                 track_rows.append((f, lm.id, b, lm.scores.get(f, 1.0)))
         fruit_count = len(result.fruits)
     else:
-        from ..tracking import FrameObservations, PreviousFrameTracker
+        from ..instances import FrameObservations
+        from ..tracking import PreviousFrameTracker
 
         tracker = PreviousFrameTracker(m.method, cfg.tracking.gate_px, cfg.tracking.min_iou, cfg.tracking.update)
         per_id: dict = {}
