@@ -21,6 +21,11 @@ import sys
 import time
 from pathlib import Path
 
+# One BLAS thread (before numpy loads): on 2 shared cores OpenBLAS's threads spend more time synchronising than
+# computing the bundle adjustment's vector operations (measured: BA 83 -> 33 ms/frame, same results). Set
+# OPENBLAS_NUM_THREADS yourself to measure another setting.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, WORK, machine, peak_rss_mb, record, simulated_session  # noqa: E402
 
@@ -61,7 +66,7 @@ def speed(frames: int) -> dict:
     out = WORK / "track_video_runs" / "speed"
     r = run(seq, out, [], seq / "gt" / "gt.txt")
     return {"what": "speed, GT boxes", "frames": frames, **r, "peak_rss_mb": round(peak_rss_mb(), 1),
-            "load_average": os.getloadavg()}
+            "load_average": os.getloadavg(), "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS")}
 
 
 def acceptance(seeds: list, tum_too: bool = True) -> list:
@@ -101,7 +106,8 @@ def markdown(rows: list, speed_row: dict | None, mach: dict | None = None) -> st
         lines.append(f"| {name} | {r['boxes']} | {r['method']} | {f('HOTA')} | {f('DetA')} | {f('AssA')} | "
                      f"{f('IDF1')} | {cnt} | {f('count_error_percent')} % | {ate} |")
     if speed_row:
-        lines += ["", f"Speed (GT boxes, no detector): {speed_row['cpu_fps']} frames/s of CPU time, "
+        lines += ["", f"Speed (GT boxes, no detector; OPENBLAS_NUM_THREADS={speed_row.get('openblas_threads', '?')}): "
+                      f"{speed_row['cpu_fps']} frames/s of CPU time, "
                       f"{speed_row['wall_fps']} frames/s wall clock at load {speed_row['load_average'][0]:.1f}; "
                       f"stages (ms/frame): {speed_row['stage_ms']}; peak RSS {speed_row['peak_rss_mb']} MB."]
     return "\n".join(lines) + "\n"
