@@ -630,7 +630,8 @@ class WindowedSfM:
                         missing, len(frames))
         kept = [lm for lm in self.landmarks.values()
                 if lm.fruit and len(lm.boxes) >= self.p.min_frames_per_fruit]
-        dropped = sum(1 for lm in self.landmarks.values() if lm.fruit and 0 < len(lm.boxes) < self.p.min_frames_per_fruit)
+        dropped = sum(1 for lm in self.landmarks.values()
+                      if lm.fruit and 0 < len(lm.boxes) < self.p.min_frames_per_fruit)
         generic = np.array([lm.X for lm in self.landmarks.values() if not lm.fruit and lm.X is not None]).reshape(-1, 3)
         return VideoResult(frames, poses, missing, kept, dropped, generic, dict(self.stats))
 
