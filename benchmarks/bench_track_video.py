@@ -21,6 +21,11 @@ import sys
 import time
 from pathlib import Path
 
+# One BLAS thread (before numpy loads): on 2 shared cores OpenBLAS's threads spend more time synchronising than
+# computing the bundle adjustment's vector operations (measured: BA 83 -> 33 ms/frame, same results). Set
+# OPENBLAS_NUM_THREADS yourself to measure another setting.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, WORK, machine, peak_rss_mb, record, simulated_session  # noqa: E402
 
@@ -61,7 +66,7 @@ def speed(frames: int) -> dict:
     out = WORK / "track_video_runs" / "speed"
     r = run(seq, out, [], seq / "gt" / "gt.txt")
     return {"what": "speed, GT boxes", "frames": frames, **r, "peak_rss_mb": round(peak_rss_mb(), 1),
-            "load_average": os.getloadavg()}
+            "load_average": os.getloadavg(), "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS")}
 
 
 def acceptance(seeds: list, tum_too: bool = True) -> list:
@@ -82,12 +87,15 @@ def acceptance(seeds: list, tum_too: bool = True) -> list:
     return rows
 
 
-def markdown(rows: list, speed_row: dict | None) -> str:
+def markdown(rows: list, speed_row: dict | None, mach: dict | None = None) -> str:
+    mach = mach or machine()
     lines = ["# track-video (colour only): acceptance experiment", "",
-             f"Machine: {machine()['cpu']}, {machine()['cores']} cores (shared; load average "
-             f"{os.getloadavg()[0]:.1f}). Simulated rows: 2 m, 150 frames, 640x480, seeds as listed. "
-             "Table 2 of the CoTracker fruit-tracking paper (MOrangeT oranges, YOLOv5 boxes): HOTA 47.5 on average, count error "
-             "11.3 % (all sequences).", "",
+             "Command: `nice -n 10 .venv/bin/python benchmarks/bench_track_video.py --acceptance --seeds 0 1` "
+             f"(commit {mach.get('commit', '?')}, {mach.get('date', '?')}), then `--report` for this file.", "",
+             f"Machine: {mach['cpu']}, {mach['cores']} cores (shared with other jobs; load average "
+             f"{os.getloadavg()[0]:.1f} when written). Simulated rows: 2 m, 150 frames, 640x480, seeds as listed. "
+             "Table 2 of the CoTracker fruit-tracking paper (MOrangeT oranges, YOLOv5 boxes): HOTA 47.5 on average, "
+             "count error 11.3 % (all sequences).", "",
              "| row | boxes | method | HOTA | DetA | AssA | IDF1 | count (pred/GT) | count error | ATE / path |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
@@ -98,7 +106,8 @@ def markdown(rows: list, speed_row: dict | None) -> str:
         lines.append(f"| {name} | {r['boxes']} | {r['method']} | {f('HOTA')} | {f('DetA')} | {f('AssA')} | "
                      f"{f('IDF1')} | {cnt} | {f('count_error_percent')} % | {ate} |")
     if speed_row:
-        lines += ["", f"Speed (GT boxes, no detector): {speed_row['cpu_fps']} frames/s of CPU time, "
+        lines += ["", f"Speed (GT boxes, no detector; OPENBLAS_NUM_THREADS={speed_row.get('openblas_threads', '?')}): "
+                      f"{speed_row['cpu_fps']} frames/s of CPU time, "
                       f"{speed_row['wall_fps']} frames/s wall clock at load {speed_row['load_average'][0]:.1f}; "
                       f"stages (ms/frame): {speed_row['stage_ms']}; peak RSS {speed_row['peak_rss_mb']} MB."]
     return "\n".join(lines) + "\n"
@@ -116,13 +125,14 @@ def main() -> None:
     a = ap.parse_args()
     if a.report:
         data = json.loads((RESULTS / "track_video.json").read_text())
-        rows, sp = {}, None
+        rows, sp, mach = {}, None, None
         for e in data:
             for r in e.get("acceptance", []):
                 rows[(r.get("sequence"), r["seed"], r["boxes"], r["method"])] = r
+                mach = e.get("machine")
             sp = e.get("speed") or sp
         order = sorted(rows, key=lambda k: (k[0] is not None, k[1] if k[1] is not None else -1, k[2], k[3]))
-        (RESULTS / "track_video.md").write_text(markdown([rows[k] for k in order], sp))
+        (RESULTS / "track_video.md").write_text(markdown([rows[k] for k in order], sp, mach))
         return
     entry = {}
     if not a.no_speed:

@@ -277,9 +277,11 @@ monocular:
   ba_loss: huber
   ba_loss_scale_px: 2.0
   ba_max_evaluations: 15
-  ba_final_max_evaluations: 50
+  ba_final_max_evaluations: 20
   reidentify: true
   merge_fragments: true
+  fruit_sigma_box_fraction: 0.1
+  fruits_carry_poses: true
   scale_from: none
   scale_value_m: null
   fps: null

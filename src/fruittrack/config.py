@@ -692,8 +692,9 @@ class MonocularConfig:
     # each gave on a simulated row: docs/defaults.md).
     min_triangulation_angle_deg: float = 3.0
     triangulation_max_error_px: float = 3.0
-    # Bundle adjustment over the last ba_local_windows windows every ba_interval_windows windows (Sec. 2.7 optimises
-    # whenever landmarks are added: every window), and over everything at the end.
+    # Bundle adjustment over the last ba_local_windows windows every ba_interval_windows windows, and over everything
+    # at the end (Sec. 2.7 optimises whenever landmarks are added: every window). Sparser or smaller adjustments
+    # lost the poses on a simulated row (docs/defaults.md).
     ba_interval_windows: int = 1
     ba_local_windows: int = 3
     # Robust loss (scipy least_squares) with its scale in pixels: residuals up to ~2 px are the tracking and
@@ -701,12 +702,21 @@ class MonocularConfig:
     ba_loss: Literal["huber", "soft_l1", "cauchy", "linear"] = "huber"
     ba_loss_scale_px: float = 2.0
     ba_max_evaluations: int = 15
-    ba_final_max_evaluations: int = 50
+    # The final pass starts from locally adjusted windows and only spreads their corrections: a fixed budget.
+    ba_final_max_evaluations: int = 20
     # Give a box to a triangulated landmark whose projection falls inside it (keeps ids through occlusions).
     reidentify: bool = True
-    # Join fruit landmarks of one fruit after the video (never in the same frame, one projects into the other's
-    # boxes in >= 80 % of its frames).
+    # Join fruit landmarks of one fruit after the video (never in boxes of the same frame, each one's point projects,
+    # in the median frame, within half a box diagonal of the other's box centre).
     merge_fragments: bool = True
+    # Noise of a fruit observation (its tracked point or box centre standing for the fruit's centre) as a fraction of
+    # its box diagonal: a leaf over part of the fruit moves the box centre by up to ~1/3 of the box, i.e. 3 sigma.
+    # A fruit no point explains to triangulation_max_error_px pixels gets a loose point within that many sigmas
+    # (for re-identification and joining, never for the poses).
+    fruit_sigma_box_fraction: float = 0.1
+    # Fruit landmarks (those a point explains to the pixel) enter resection and bundle adjustment beside the corners
+    # (the method's SfM has only fruits; without corners they always do). Measured: docs/defaults.md.
+    fruits_carry_poses: bool = True
     # Scale of the reconstruction: none (arbitrary units: the initialisation baseline is 1), camera_height_m (the
     # camera's height above the dominant plane of generic points below it), distance_m (the camera's path length
     # over the video), depth_first_frame (the median ratio of the first frame's depth image to the landmark depths).

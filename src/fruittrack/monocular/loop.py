@@ -55,6 +55,10 @@ class Landmark:
     obs: dict = field(default_factory=dict)  # frame -> (2,) pixel observation used by the SfM
     boxes: dict = field(default_factory=dict)  # frame -> (4,) xyxy (fruit landmarks)
     scores: dict = field(default_factory=dict)  # frame -> detection score
+    # X of a fruit that only a box-sized tolerance explains (see _triangulate): used to re-identify and join
+    # fruits, never to estimate poses.
+    loose: bool = False
+    tried: int = 0  # posed observations at the last failed loose triangulation (retried when it gains one)
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,8 @@ class LoopParams:
     ba_final_max_evaluations: int
     reidentify: bool
     merge_fragments: bool
+    fruit_sigma_box_fraction: float
+    fruits_carry_poses: bool
     seed: int = 0
 
 
@@ -246,6 +252,20 @@ class WindowedSfM:
             with self._time("bundle_adjustment"):
                 self._local_ba()
 
+    def _carries_poses(self, lm: Landmark) -> bool:
+        """Resection and bundle adjustment use corners and, unless ``fruits_carry_poses`` is off (it is needed
+        without corners), the fruits whose point explains their observations to the pixel (not the loose ones)."""
+        return not lm.fruit or (not lm.loose and (self.p.fruits_carry_poses or self.p.generic_points == 0))
+
+    def _sigma_px(self, lm: Landmark, f: int) -> float:
+        """Noise of one observation: ~1 px for a tracked corner; for a fruit, a fraction of its box (the box centre
+        or a point on the fruit's surface stands for the fruit's centre, and a partly occluded fruit's box centre
+        moves over the fruit by up to half the box)."""
+        b = lm.boxes.get(f) if lm.fruit else None
+        if b is None:
+            return 1.0
+        return max(1.0, self.p.fruit_sigma_box_fraction * float(np.hypot(b[2] - b[0], b[3] - b[1])))
+
     # ------------------------------------------------------------------ association (Sec. 2.5, 2.6)
 
     def _associate(self, frames: list[int], tracks: dict) -> None:
@@ -352,7 +372,7 @@ class WindowedSfM:
             ids |= set(tracks)
         for lid in sorted(ids):
             lm = self.landmarks[lid]
-            if lm.X is None:
+            if lm.X is None or not self._carries_poses(lm):
                 continue
             if f in lm.obs:
                 X.append(lm.X)
@@ -420,23 +440,50 @@ class WindowedSfM:
             if len(fs) < 2:
                 continue
             Ts = [self.poses[f] for f in fs]
-            px = np.array([lm.obs[f] for f in fs])
-            X = sfm.triangulate(self.K, Ts, px)
-            if not np.isfinite(X).all():
+            X = sfm.triangulate(self.K, Ts, np.array([lm.obs[f] for f in fs]))
+            if np.isfinite(X).all():
+                err, z = self._reprojection(X, fs, lm)
+                angle = sfm.ray_angle_deg(Ts, X)
+                if (z > 0).all() and err.max() < thr and angle >= self.p.min_triangulation_angle_deg:
+                    lm.X = X  # explained to the pixel: one of the SfM's landmarks
+                    continue
+            if not lm.fruit or (recent is not None and len(fs) == lm.tried):
+                continue
+            lm.tried = len(fs)
+            lim = thr * np.array([self._sigma_px(lm, f) for f in fs])
+            use = np.ones(len(fs), bool)
+            # DLT on the observations, then again on those it explains (a fruit's box centre that an occluder moved
+            # leaves the set); accepted when every remaining one is explained, in front of the cameras, and the
+            # rays span the minimum angle.
+            for _ in range(5):
+                Ts = [self.poses[f] for f, u in zip(fs, use) if u]
+                X = sfm.triangulate(self.K, Ts, np.array([lm.obs[f] for f, u in zip(fs, use) if u]))
+                if not np.isfinite(X).all():
+                    break
+                err, z = self._reprojection(X, fs, lm)
+                good = (err < lim) & (z > 0)
+                if good.sum() < 2 or np.array_equal(good, use):
+                    break
+                use = good
+            if not np.isfinite(X).all() or good.sum() < 2 or (good & ~use).any() or (use & ~good).any():
                 continue
             if sfm.ray_angle_deg(Ts, X) < self.p.min_triangulation_angle_deg:
                 continue
-            errs, ok = [], True
-            for T, x in zip(Ts, px):
-                uv, z = sfm.project_points(self.K, T, X[None])
-                ok &= bool(z[0] > 0)
-                errs.append(float(np.linalg.norm(uv[0] - x)))
-            if ok and max(errs) < thr:
-                lm.X = X
+            lm.X, lm.loose = X, True
+
+    def _reprojection(self, X: np.ndarray, fs: list, lm: Landmark) -> tuple[np.ndarray, np.ndarray]:
+        """Reprojection errors (px) and depths of one point in the posed frames ``fs``."""
+        R = np.array([self.poses[f][:3, :3] for f in fs])
+        t = np.array([self.poses[f][:3, 3] for f in fs])
+        Xc = R @ X + t
+        z = Xc[:, 2]
+        zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
+        uv = np.stack([self.K[0, 0] * Xc[:, 0] / zs + self.K[0, 2], self.K[1, 1] * Xc[:, 1] / zs + self.K[1, 2]], 1)
+        return np.linalg.norm(uv - np.array([lm.obs[f] for f in fs]), axis=1), z
 
     def _ba(self, free_frames: set, max_eval: int) -> None:
         ids = sorted(set().union(*(self.frame_obs.get(f, set()) for f in free_frames)))
-        lms = [self.landmarks[i] for i in ids if self.landmarks[i].X is not None]
+        lms = [lm for lm in (self.landmarks[i] for i in ids) if lm.X is not None and self._carries_poses(lm)]
         if not lms:
             return
         frames = sorted({f for lm in lms for f in lm.obs if f in self.poses})
@@ -504,19 +551,24 @@ class WindowedSfM:
             self._triangulate()
             a = self.init_pair[0]
             self._ba(set(self.poses) - {a}, self.p.ba_final_max_evaluations)
+            for lm in self.landmarks.values():  # loose fruit points again from the final poses
+                if lm.loose:
+                    lm.X, lm.loose = None, False
+            self._triangulate()
         with self._time("association"):
             if self.p.merge_fragments:
                 self._merge_fragments()
         return self._result()
 
     def _merge_fragments(self) -> None:
-        """Join fruit landmarks of one fruit: B into A when they are never in boxes of the same frame and A's 3D
-        point projects into B's boxes in at least 80 % of B's posed frames (a scale-free test)."""
+        """Join fruit landmarks of one fruit: B into A when they are never in boxes of the same frame, A came first,
+        and each one's 3D point projects, in the median of the other's frames, within the circle around the other's
+        box (half its diagonal from its centre; a scale-free test: the fruit's centre lies on the fruit). B without
+        a point is judged by A's projection alone. The closest such A takes B."""
         fruits = sorted((lm for lm in self.landmarks.values() if lm.fruit and lm.boxes), key=lambda l: min(l.boxes))
         joined = 0
         for lm_b in fruits[::-1]:
-            fb = sorted(f for f in lm_b.boxes if f in self.poses)
-            if not fb:
+            if not any(f in self.poses for f in lm_b.boxes):
                 continue
             first_b = min(lm_b.boxes)
             frames_b = set(lm_b.boxes)
@@ -524,14 +576,11 @@ class WindowedSfM:
                     and not (frames_b & set(a.boxes))]
             if not cand:
                 continue
-            X = np.array([a.X for a in cand])
-            inside = np.zeros(len(cand))
-            for f in fb:
-                uv, z = sfm.project_points(self.K, self.poses[f], X)
-                x1, y1, x2, y2 = lm_b.boxes[f]
-                inside += (z > 0) & (uv[:, 0] >= x1) & (uv[:, 0] <= x2) & (uv[:, 1] >= y1) & (uv[:, 1] <= y2)
-            k = int(np.argmax(inside))
-            if inside[k] / len(fb) >= 0.8:
+            score = self._box_distances(np.array([a.X for a in cand]), lm_b)
+            if lm_b.X is not None:
+                score = np.maximum(score, [self._box_distances(lm_b.X[None], a)[0] for a in cand])
+            k = int(np.argmin(score))
+            if score[k] <= 0.5:
                 best = cand[k]
                 best.boxes.update(lm_b.boxes)
                 best.scores.update(lm_b.scores)
@@ -543,6 +592,25 @@ class WindowedSfM:
                 lm_b.boxes, lm_b.scores = {}, {}
                 joined += 1
         self.stats["fragments_joined"] = joined
+
+    def _box_distances(self, X: np.ndarray, lm: Landmark) -> np.ndarray:
+        """``X (C,3)`` -> ``(C,)``: median over ``lm``'s posed frames of |projection - box centre| / box diagonal
+        (inf behind the camera)."""
+        fs = [f for f in lm.boxes if f in self.poses]
+        if not fs:
+            return np.full(len(X), np.inf)
+        B = np.array([lm.boxes[f] for f in fs])
+        R = np.array([self.poses[f][:3, :3] for f in fs])
+        t = np.array([self.poses[f][:3, 3] for f in fs])
+        Xc = np.einsum("fij,cj->cfi", R, X) + t[None]  # (C,F,3)
+        z = Xc[..., 2]
+        zs = np.where(z > 1e-9, z, 1e-9)
+        uv = np.stack([self.K[0, 0] * Xc[..., 0] / zs + self.K[0, 2], self.K[1, 1] * Xc[..., 1] / zs + self.K[1, 2]],
+                      axis=-1)
+        c = np.stack([(B[:, 0] + B[:, 2]) / 2, (B[:, 1] + B[:, 3]) / 2], axis=1)
+        diag = np.maximum(np.hypot(B[:, 2] - B[:, 0], B[:, 3] - B[:, 1]), 1.0)
+        d = np.where(z > 0, np.linalg.norm(uv - c[None], axis=2) / diag[None], np.inf)
+        return np.median(d, axis=1)
 
     def _result(self) -> "VideoResult":
         frames = self.frames_seen
@@ -562,7 +630,8 @@ class WindowedSfM:
                         missing, len(frames))
         kept = [lm for lm in self.landmarks.values()
                 if lm.fruit and len(lm.boxes) >= self.p.min_frames_per_fruit]
-        dropped = sum(1 for lm in self.landmarks.values() if lm.fruit and 0 < len(lm.boxes) < self.p.min_frames_per_fruit)
+        dropped = sum(1 for lm in self.landmarks.values()
+                      if lm.fruit and 0 < len(lm.boxes) < self.p.min_frames_per_fruit)
         generic = np.array([lm.X for lm in self.landmarks.values() if not lm.fruit and lm.X is not None]).reshape(-1, 3)
         return VideoResult(frames, poses, missing, kept, dropped, generic, dict(self.stats))
 
