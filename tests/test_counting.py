@@ -212,6 +212,17 @@ def test_pass_alignment_recovers_the_drift_and_merges_each_fruit_once():
     assert res.count == 45  # 40 seen twice, 5 new
     base = finish(inst, 3, 0.154, 0.1, 3)  # closest-first merge on the drifted positions
     assert base.count > res.count
+    # a minority agreeing on a shift (localisation scatter, chance neighbours) moves nothing
+    owner_minor = owner.copy()
+    scatter = inst.positions.copy()
+    rng = np.random.default_rng(3)
+    late = np.flatnonzero(owner == 1)
+    # 12 of 45 keep the drift's shift; the others lie 6-14 cm from their first instance in random directions
+    u = rng.normal(size=(len(late) - 12, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    scatter[late[12:]] += -off + u * rng.uniform(0.06, 0.14, (len(late) - 12, 1))
+    off_minor, sup_minor = pass_offsets(scatter, np.ones(len(inst), bool), owner_minor, 0.154, 0.054)
+    assert np.allclose(off_minor[1], 0) and sup_minor[1] == 0
     # without drift the alignment finds (almost) nothing to move and nothing changes
     inst0, _ = _two_pass_instances(np.zeros(3))
     assert finish(inst0, 3, 0.154, 0.1, 3, passes, 0.054).count == 45

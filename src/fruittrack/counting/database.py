@@ -304,9 +304,11 @@ def pass_offsets(positions: np.ndarray, candidates: np.ndarray, owner: np.ndarra
     common displacement from their first instances, while chance neighbours scatter. Pass p starts from pass
     p-1's offset (the drift since then is one turn's, within ``radius_m``); every confirmed instance of p votes
     with its displacements to the corrected earlier instances within ``radius_m``, and the displacement most
-    instances agree with (within ``tolerance_m``) is averaged over its inliers. With fewer than ``min_support``
-    agreeing instances, or a shift within ``tolerance_m`` (the gate: such drift does not split fruits, and the
-    few instances left to vote then are chance neighbours), the pass keeps p-1's offset (support 0).
+    instances agree with (within ``tolerance_m``) is averaged over its inliers. Unless at least half of the
+    voting instances (and ``min_support``) agree, or when the shift is within ``tolerance_m`` (the gate: such
+    drift does not split fruits, and the few instances left to vote are chance neighbours), the pass keeps p-1's
+    offset (support 0): chance neighbours and the scatter of a poor localisation also make clusters of votes,
+    but never of most of the pass.
     """
     from scipy.spatial import cKDTree
 
@@ -327,8 +329,11 @@ def pass_offsets(positions: np.ndarray, candidates: np.ndarray, owner: np.ndarra
                 agree = np.array([len(np.unique(who[c])) for c in close])
                 best = int(np.lexsort((np.linalg.norm(d, axis=1), -agree))[0])
                 step = d[close[best]].mean(0)
-                # a shift within the gate is left to the association, which absorbs it anyway
-                if agree[best] >= min_support and np.linalg.norm(step) > tolerance_m:
+                # a drift moves the whole pass: most of its fruits near earlier ones must agree (0.94-0.98 of
+                # them on drifted simulated drives, 0.2-0.4 for chance or localisation scatter); a shift within
+                # the gate is left to the association, which absorbs it anyway
+                voters = len(np.unique(who))
+                if agree[best] >= max(min_support, 0.5 * voters) and np.linalg.norm(step) > tolerance_m:
                     offsets[p] = offsets[p] + step
                     support[p] = agree[best]
         corrected[owner == p] = positions[owner == p] + offsets[p]
