@@ -141,126 +141,152 @@ def _sample_indices(n: int, k: int) -> list:
 
 def check_sequence(seq, cfg, frames: int | None = None, alignment: bool = True, raise_read_errors: bool = False,
                    source: str | None = None) -> CheckReport:
-    """Check a reader (``dataloaders.open_sequence``) against ``cfg`` (its gate, depth scale, odometry mode).
+    """Check a reader (``dataloaders.open_sequence``) against ``cfg`` (its gate, depth scale, odometry mode):
+    frames and timestamps, intrinsics, then on sampled frames valid depth, depth scale, fruit gate and the
+    depth-to-colour alignment, and the poses.
 
     ``raise_read_errors``: let an ``InputError`` of reading a frame propagate (``preflight``); else it becomes an
     error of the report.
     """
     c = cfg.check
-    checks: list[Check] = []
-    add = lambda name, sev, msg: checks.append(Check(name, sev, msg))  # noqa: E731
-    n = len(seq)
-    cam = seq.camera
     fmt = getattr(seq, "format", "folder")
     src = source or str(seq.root)
-    if n == 0:
-        add("frames", "error", "no frames")
-        return CheckReport(src, fmt, tuple(checks))
-    if hasattr(seq, "describe_topics"):
-        add("topics", "ok", seq.describe_topics())
-    ts = timestamps_of(seq)
-    msg = f"{n} frames"
-    if ts is not None and len(ts) > 1:
-        dt = np.diff(ts)
-        med = float(np.median(dt))
-        msg += f", {1 / med:.1f} Hz over {ts[-1] - ts[0]:.1f} s" if med > 0 else ""
-        if (dt <= 0).any():
-            add("frames", "warn", msg + f"; {int((dt <= 0).sum())} timestamp(s) not increasing")
-        elif med > 0 and (dt > c.gap_factor * med).any():
-            gaps = np.flatnonzero(dt > c.gap_factor * med)
-            k = int(gaps[np.argmax(dt[gaps])])
-            add("frames", "warn", msg + f"; {len(gaps)} gap(s) over {c.gap_factor:g}x the frame interval, longest "
-                                        f"{dt[k]:.3f} s after frame {k} (dropped frames: odometry may jump)")
-        else:
-            add("frames", "ok", msg + ", no timestamp gaps")
-    else:
-        add("frames", "ok", msg + " (no timestamps)")
-
-    K = cam.K
-    w, h = cam.width, cam.height
-    fov = np.degrees(2 * np.arctan(w / (2 * K[0, 0])))
-    cx, cy = K[0, 2], K[1, 2]
-    if not (0.3 * w < cx < 0.7 * w and 0.3 * h < cy < 0.7 * h):
-        add("intrinsics", "error", f"principal point ({cx:.0f}, {cy:.0f}) is far from the centre of the {w}x{h} "
-                                   f"image: the intrinsics are for another resolution (about {2 * cx:.0f}x"
-                                   f"{2 * cy:.0f}); scale K to the image size")
-    elif not 20 <= fov <= 150:
-        add("intrinsics", "warn", f"fx {K[0, 0]:.1f} gives a {fov:.0f} deg horizontal field of view at {w}x{h}: "
-                                  "intrinsics for another resolution?")
-    else:
-        add("intrinsics", "ok", f"{w}x{h}, fx {K[0, 0]:.1f} fy {K[1, 1]:.1f} cx {cx:.1f} cy {cy:.1f} "
-                                f"({fov:.0f} deg horizontal field of view)")
-
-    rgbs, depths = [], []
-    for i in _sample_indices(n, c.frames if frames is None else frames):
-        for name, read, out in (("depth", seq.read_depth, depths), ("colour", seq.read_rgb, rgbs)):
-            if name == "colour" and not alignment:
-                continue
-            try:
-                out.append(read(i))
-            except InputError as e:
-                if raise_read_errors:
-                    raise
-                add(name, "error", str(e))
-                return CheckReport(src, fmt, tuple(checks))
+    if len(seq) == 0:
+        return CheckReport(src, fmt, (Check("frames", "error", "no frames"),))
+    checks = [Check("topics", "ok", seq.describe_topics())] if hasattr(seq, "describe_topics") else []
+    checks += [_check_frames(seq, c), _check_intrinsics(seq.camera)]
+    depths, rgbs, unreadable = _read_samples(seq, c.frames if frames is None else frames, alignment,
+                                             raise_read_errors)
+    if unreadable is not None:
+        return CheckReport(src, fmt, tuple(checks + [unreadable]))
     all_d = np.concatenate([d.reshape(-1) for d in depths])
     valid = all_d[(all_d > 0) & np.isfinite(all_d)]
     share = len(valid) / max(len(all_d), 1)
     sev = "error" if share < c.valid_depth_error_fraction else "warn" if share < c.valid_depth_warn_fraction else "ok"
-    add("valid depth", sev, f"{100 * share:.1f} % of the pixels have depth" +
-        ("; nothing to map" if sev == "error" else "; ICP and fruit centroids get weak" if sev == "warn" else ""))
-    gate = None
+    checks.append(Check("valid depth", sev, f"{100 * share:.1f} % of the pixels have depth" + (
+        "; nothing to map" if sev == "error" else "; ICP and fruit centroids get weak" if sev == "warn" else "")))
+    gate = shift = None
     if len(valid):
-        med = float(np.median(valid))
-        scale = cam.depth_scale
-        scale_msg = f"median {med:.2f} m (depth_scale {scale:g} per metre)"
-        if not c.depth_median_min_m <= med <= c.depth_median_max_m:
-            factor = 10.0 ** np.round(np.log10(med / 1.0))
-            add("depth scale", "error", f"{scale_msg}: no RGB-D camera at a crop row sees that; the depth scale is "
-                                        f"off by about x{factor:g}: try --set dataset.depth_scale={scale * factor:g}")
-        elif not c.depth_typical_min_m <= med <= c.depth_typical_max_m:
-            add("depth scale", "warn", scale_msg + f": unusual (typical {c.depth_typical_min_m:g}-"
-                                                   f"{c.depth_typical_max_m:g} m); is depth_scale right?")
-        else:
-            add("depth scale", "ok", scale_msg)
+        checks.append(_check_depth_scale(float(np.median(valid)), seq.camera.depth_scale, c))
         gate = suggest_gate(valid)
-        d = cfg.dataset
-        inside = float(((valid > d.depth_min_m) & (valid < d.depth_max_m)).mean())
-        hint = (f"; the depth histogram suggests {gate[0]:.1f}-{gate[1]:.1f} m: --set dataset.depth_min_m={gate[0]:.1f} "
-                f"--set dataset.depth_max_m={gate[1]:.1f}") if gate else ""
-        gmsg = f"fruit gate {d.depth_min_m:g}-{d.depth_max_m:g} m holds {100 * inside:.1f} % of the valid depth"
-        if inside == 0:
-            add("gate", "error", gmsg + ": the map would be empty" + hint)
-        elif inside < c.gate_warn_fraction:
-            add("gate", "warn", gmsg + ": few fruit can be mapped" + hint)
-        else:
-            add("gate", "ok", gmsg + (f" (histogram: nearest mode {gate[0]:.1f}-{gate[1]:.1f} m)" if gate else ""))
-    shift = None
-    if alignment and len(valid) and rgbs:
-        sx = sy = None
-        for rgb, dep in zip(rgbs, depths):
-            a, b = depth_edge_shift(rgb, dep, c.max_shift_px)
-            sx, sy = (a, b) if sx is None else (sx + a, sy + b)
-        (dx, cx_), (dy, cy_) = best_shift(sx), best_shift(sy)
-        # Without contrast (flat scores) there is no evidence of a shift either way.
-        dx, dy = (dx if cx_ > c.shift_min_contrast else 0), (dy if cy_ > c.shift_min_contrast else 0)
-        shift = (dx, dy)
-        worst = max(abs(dx), abs(dy))
-        amsg = f"depth edges line up with colour edges best at a shift of ({dx:+d}, {dy:+d}) px"
-        if worst >= c.shift_error_px:
-            add("alignment", "error", amsg + ": depth is not registered to colour; record depth aligned to colour "
-                                             "(RealSense: aligned_depth_to_color) or register it before mapping")
-        elif worst >= c.shift_warn_px:
-            add("alignment", "warn", amsg + ": depth is slightly misregistered (or the streams are out of sync)")
-        else:
-            add("alignment", "ok", amsg)
-    if cfg.odometry.mode == "given" and seq.poses is None:
-        add("poses", "error", "odometry.mode 'given' needs one pose per frame, and the recording has none (a folder: "
-                              "poses.txt; a bag: TF to the camera or nav_msgs/Odometry)")
-    else:
-        add("poses", "ok", ("given poses: yes" if seq.poses is not None else "given poses: no (ICP odometry)")
-            + (", ground truth: yes" if getattr(seq, "gt_poses", None) is not None else ""))
+        checks.append(_check_gate(valid, gate, cfg.dataset, c))
+        if alignment and rgbs:
+            shift, check = _check_alignment(rgbs, depths, c)
+            checks.append(check)
+    checks.append(_check_poses(seq, cfg))
     return CheckReport(src, fmt, tuple(checks), gate, shift)
+
+
+def _check_frames(seq, c) -> Check:
+    """Frame count, rate and timestamp gaps (dropped frames make the odometry jump)."""
+    n = len(seq)
+    ts = timestamps_of(seq)
+    msg = f"{n} frames"
+    if ts is None or len(ts) <= 1:
+        return Check("frames", "ok", msg + " (no timestamps)")
+    dt = np.diff(ts)
+    med = float(np.median(dt))
+    msg += f", {1 / med:.1f} Hz over {ts[-1] - ts[0]:.1f} s" if med > 0 else ""
+    if (dt <= 0).any():
+        return Check("frames", "warn", msg + f"; {int((dt <= 0).sum())} timestamp(s) not increasing")
+    if med > 0 and (dt > c.gap_factor * med).any():
+        gaps = np.flatnonzero(dt > c.gap_factor * med)
+        k = int(gaps[np.argmax(dt[gaps])])
+        return Check("frames", "warn", msg + f"; {len(gaps)} gap(s) over {c.gap_factor:g}x the frame interval, "
+                                             f"longest {dt[k]:.3f} s after frame {k} (dropped frames: odometry may "
+                                             "jump)")
+    return Check("frames", "ok", msg + ", no timestamp gaps")
+
+
+def _check_intrinsics(cam) -> Check:
+    """The principal point near the image centre and a plausible field of view: intrinsics of this resolution."""
+    K, w, h = cam.K, cam.width, cam.height
+    fov = np.degrees(2 * np.arctan(w / (2 * K[0, 0])))
+    cx, cy = K[0, 2], K[1, 2]
+    if not (0.3 * w < cx < 0.7 * w and 0.3 * h < cy < 0.7 * h):
+        return Check("intrinsics", "error", f"principal point ({cx:.0f}, {cy:.0f}) is far from the centre of the "
+                                            f"{w}x{h} image: the intrinsics are for another resolution (about "
+                                            f"{2 * cx:.0f}x{2 * cy:.0f}); scale K to the image size")
+    if not 20 <= fov <= 150:
+        return Check("intrinsics", "warn", f"fx {K[0, 0]:.1f} gives a {fov:.0f} deg horizontal field of view at "
+                                           f"{w}x{h}: intrinsics for another resolution?")
+    return Check("intrinsics", "ok", f"{w}x{h}, fx {K[0, 0]:.1f} fy {K[1, 1]:.1f} cx {cx:.1f} cy {cy:.1f} "
+                                     f"({fov:.0f} deg horizontal field of view)")
+
+
+def _read_samples(seq, frames: int, colour: bool, raise_errors: bool) -> tuple[list, list, Check | None]:
+    """Depth (and colour) of the sampled frames, and the error check of the first unreadable one (None if all
+    were read; ``raise_errors``: its ``InputError`` propagates instead)."""
+    depths, rgbs = [], []
+    for i in _sample_indices(len(seq), frames):
+        for name, read, out in (("depth", seq.read_depth, depths), ("colour", seq.read_rgb, rgbs)):
+            if name == "colour" and not colour:
+                continue
+            try:
+                out.append(read(i))
+            except InputError as e:
+                if raise_errors:
+                    raise
+                return depths, rgbs, Check(name, "error", str(e))
+    return depths, rgbs, None
+
+
+def _check_depth_scale(median_m: float, scale: float, c) -> Check:
+    """A median depth no crop-row camera sees means the depth scale is off by a power of ten."""
+    msg = f"median {median_m:.2f} m (depth_scale {scale:g} per metre)"
+    if not c.depth_median_min_m <= median_m <= c.depth_median_max_m:
+        factor = 10.0 ** np.round(np.log10(median_m / 1.0))
+        return Check("depth scale", "error", f"{msg}: no RGB-D camera at a crop row sees that; the depth scale is "
+                                             f"off by about x{factor:g}: try --set dataset.depth_scale="
+                                             f"{scale * factor:g}")
+    if not c.depth_typical_min_m <= median_m <= c.depth_typical_max_m:
+        return Check("depth scale", "warn", msg + f": unusual (typical {c.depth_typical_min_m:g}-"
+                                                  f"{c.depth_typical_max_m:g} m); is depth_scale right?")
+    return Check("depth scale", "ok", msg)
+
+
+def _check_gate(valid_m: np.ndarray, gate, d, c) -> Check:
+    """How much of the valid depth the fruit gate ``dataset.depth_min_m..depth_max_m`` holds, with the gate the
+    depth histogram suggests (:func:`suggest_gate`)."""
+    inside = float(((valid_m > d.depth_min_m) & (valid_m < d.depth_max_m)).mean())
+    hint = (f"; the depth histogram suggests {gate[0]:.1f}-{gate[1]:.1f} m: --set dataset.depth_min_m={gate[0]:.1f} "
+            f"--set dataset.depth_max_m={gate[1]:.1f}") if gate else ""
+    msg = f"fruit gate {d.depth_min_m:g}-{d.depth_max_m:g} m holds {100 * inside:.1f} % of the valid depth"
+    if inside == 0:
+        return Check("gate", "error", msg + ": the map would be empty" + hint)
+    if inside < c.gate_warn_fraction:
+        return Check("gate", "warn", msg + ": few fruit can be mapped" + hint)
+    return Check("gate", "ok", msg + (f" (histogram: nearest mode {gate[0]:.1f}-{gate[1]:.1f} m)" if gate else ""))
+
+
+def _check_alignment(rgbs: list, depths: list, c) -> tuple[tuple[int, int], Check]:
+    """The pixel shift at which depth edges line up best with colour edges, summed over the sampled frames."""
+    sx = sy = None
+    for rgb, dep in zip(rgbs, depths):
+        a, b = depth_edge_shift(rgb, dep, c.max_shift_px)
+        sx, sy = (a, b) if sx is None else (sx + a, sy + b)
+    (dx, cx_), (dy, cy_) = best_shift(sx), best_shift(sy)
+    # Without contrast (flat scores) there is no evidence of a shift either way.
+    dx, dy = (dx if cx_ > c.shift_min_contrast else 0), (dy if cy_ > c.shift_min_contrast else 0)
+    worst = max(abs(dx), abs(dy))
+    msg = f"depth edges line up with colour edges best at a shift of ({dx:+d}, {dy:+d}) px"
+    if worst >= c.shift_error_px:
+        check = Check("alignment", "error", msg + ": depth is not registered to colour; record depth aligned to "
+                                                  "colour (RealSense: aligned_depth_to_color) or register it before "
+                                                  "mapping")
+    elif worst >= c.shift_warn_px:
+        check = Check("alignment", "warn", msg + ": depth is slightly misregistered (or the streams are out of sync)")
+    else:
+        check = Check("alignment", "ok", msg)
+    return (dx, dy), check
+
+
+def _check_poses(seq, cfg) -> Check:
+    if cfg.odometry.mode == "given" and seq.poses is None:
+        return Check("poses", "error", "odometry.mode 'given' needs one pose per frame, and the recording has none "
+                                       "(a folder: poses.txt; a bag: TF to the camera or nav_msgs/Odometry)")
+    return Check("poses", "ok", ("given poses: yes" if seq.poses is not None else "given poses: no (ICP odometry)")
+                 + (", ground truth: yes" if getattr(seq, "gt_poses", None) is not None else ""))
 
 
 def check_path(path, cfg, frames: int | None = None) -> CheckReport:
