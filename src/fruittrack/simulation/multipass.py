@@ -237,94 +237,147 @@ def simulate_field(out: Path, cfg, drive: str, seed: int = 0, overwrite: bool = 
     return out
 
 
+@dataclass
+class _LidarPlan:
+    """The LiDAR scans of a drive: times, true poses (world_from_base) and the drift added to each scan."""
+
+    times: np.ndarray  # (S,)
+    T_world_true: np.ndarray  # (S,4,4)
+    drift_m: np.ndarray  # (S,3)
+
+
 def _render_drive(stage: Path, cfg, drive: str, seed: int, plan: Drive, progress) -> None:
-    from ..counting.density import density_grid, grid_to_csv
-    from ..counting.lidar_io import format_mot_boxes, interpolate_poses, write_point_map, write_tum_poses
+    """Render a drive into ``stage``: the session folder, the robot's drifted poses, the LiDAR map and poses and
+    the counting ground truth."""
+    from ..counting.lidar_io import format_mot_boxes, interpolate_poses
     from ..io import format_kitti_poses
-    from ..segmentation.base import detections_from_label_image
-    from . import _SessionWriter, _VoxelAccumulator, _rng, session_states
+    from . import _SessionWriter, _rng, session_states
     from . import scene as sc
-    from .render import NoiseModel, Renderer
+    from ..safety import MARKER, MARKER_TEXT
 
     sim, mp = cfg.simulation, cfg.multipass
     row, evolution = session_states(sim, seed, 1)
     state = evolution[0][0]
     width, height, K = sc.intrinsics(sim)
     T_base_cam = sc.base_from_camera(sim)
-    T_base_lidar = make_T(t=np.array([0.0, 0.0, sim.camera_height_m]))
-    noise = NoiseModel.from_config(sim)
-    renderer = Renderer(sc.static_parts(row) + sc.dynamic_parts(state), width, height, K)
-    poses_scene = plan.poses_scene
-    F = len(poses_scene)
-    T_scene_world = poses_scene[0].copy()
+    T_scene_world = plan.poses_scene[0].copy()
     T_world_scene = np.linalg.inv(T_scene_world)
-    from ..safety import MARKER, MARKER_TEXT
-
     (stage / MARKER).unlink(missing_ok=True)
     stage.rmdir()  # the session writer creates its folder itself (the staging folder is empty but for the marker)
     writer = _SessionWriter(stage, cfg, K, width, height, T_base_cam, T_scene_world)
     (stage / MARKER).write_text(MARKER_TEXT)
-    gate = (cfg.dataset.depth_min_m, cfg.dataset.depth_max_m)
-    countable_frames: dict[int, int] = {}
-    boxes = []
     times = plan.times
-    lidar_on = bool(mp.lidar)
     # LiDAR scans (true poses interpolated at their own timestamps), interleaved with the images.
-    lidar_t = np.arange(times[0] + LIDAR_PHASE_S, times[-1], 1.0 / mp.lidar_rate_hz) if lidar_on else np.zeros(0)
-    poses_world_true = np.einsum("ij,fjk->fik", T_world_scene, poses_scene)
+    lidar_t = np.arange(times[0] + LIDAR_PHASE_S, times[-1], 1.0 / mp.lidar_rate_hz) if mp.lidar else np.zeros(0)
+    poses_world_true = np.einsum("ij,fjk->fik", T_world_scene, plan.poses_scene)
     poses_world_true[0] = np.eye(4)
     drift = drift_offsets(plan, mp.drift_m, _rng(seed, 6, 0))
     lidar_true, _ = interpolate_poses(times, poses_world_true, lidar_t, 0.0)
     lidar_drift = np.stack([np.interp(lidar_t, times, drift[:, a]) for a in range(3)], axis=1) if len(lidar_t) else \
         np.zeros((0, 3))
-    dirs = lidar_directions(mp) if lidar_on else None
-    vox = _VoxelAccumulator(mp.lidar_voxel_m)
-    scan_rng = _rng(seed, 7, 0)
-    j = 0
+    lidar = _LidarPlan(lidar_t, lidar_true, lidar_drift)
     try:
-        for i in range(F):
-            T_scene_cam = poses_scene[i] @ T_base_cam
-            r = renderer.render(T_scene_cam)
-            ids, counts = np.unique(r.instance_ids[r.instance_ids > 0], return_counts=True)
-            for fid, n in zip(ids.tolist(), counts.tolist()):
-                if n < mp.min_visible_px:
-                    continue
-                dd = r.depth_m[r.instance_ids == fid]
-                if gate[0] < float(dd.mean()) < gate[1]:
-                    countable_frames[fid] = countable_frames.get(fid, 0) + 1
-            det, _ = detections_from_label_image(r.instance_ids, min_pixels=mp.min_visible_px)
-            boxes.append((det.boxes_xyxy, det.scores))
-            writer.frame(i, r, noise, _rng(seed, 5, 0, i), renderer, T_scene_cam, False)
-            while j < len(lidar_t) and lidar_t[j] < times[i] + 0.5 / mp.fps:
-                T_scene_lidar = T_scene_world @ lidar_true[j] @ T_base_lidar
-                pts = cast_scan(renderer, T_scene_lidar, dirs, mp.lidar_range_m, mp.lidar_noise_m, scan_rng)
-                pts_world = pts @ T_world_scene[:3, :3].T + T_world_scene[:3, 3] + lidar_drift[j]
-                vox.add(pts_world, np.zeros(len(pts_world), np.int64), np.zeros((len(pts_world), 3), np.uint8))
-                j += 1
-            if progress is not None:
-                progress(i + 1, F)
+        countable_frames, boxes, cloud = _render_frames(cfg, seed, plan, row, state, writer, lidar, T_world_scene,
+                                                        progress)
     except BaseException:
         writer.abort()
         raise
-    writer.finish(poses_scene, state, None, [], 0)
+    writer.finish(plan.poses_scene, state, None, [], 0)
     # The robot's estimate: drift at the turns (gt_poses.txt, written by the session writer, stays exact).
     (stage / "poses.txt").write_text(format_kitti_poses(_apply_offsets(poses_world_true, drift)))
     (stage / "passes.txt").write_text("".join(f"{p}\n" for p in plan.pass_of_frame))
     (stage / "image_times.txt").write_text("# timestamp filename\n" + "".join(
         f"{t:.6f} rgb/{i:06d}.png\n" for i, t in enumerate(times)))
     (stage / "boxes.txt").write_text(format_mot_boxes(boxes))
-    if lidar_on:
-        ld = stage / "lidar"
-        ld.mkdir()
-        write_point_map(ld / "map.ply", vox.result()[0])
-        T_est = _apply_offsets(lidar_true, lidar_drift) @ T_base_lidar
-        write_tum_poses(ld / "poses_tum.txt", lidar_t, T_est)
-        (ld / "poses_kitti.txt").write_text(format_kitti_poses(T_est))
-        (ld / "times.txt").write_text("".join(f"{t:.6f}\n" for t in lidar_t))
-        T_cam_lidar = np.linalg.inv(T_base_cam) @ T_base_lidar
-        (ld / "T_cam_from_lidar.txt").write_text("".join(" ".join(f"{v:.12g}" for v in rr) + "\n"
-                                                         for rr in T_cam_lidar))
-    # Counting ground truth.
+    if mp.lidar:
+        _write_lidar(stage / "lidar", cloud, lidar, T_base_cam, _lidar_mount(sim))
+    gate = (cfg.dataset.depth_min_m, cfg.dataset.depth_max_m)
+    n_countable = _write_count_truth(stage, cfg, state, countable_frames, T_world_scene)
+    turn_frames = [[int(np.flatnonzero(plan.turn_of_frame == k)[0]), int(np.flatnonzero(plan.turn_of_frame == k)[-1])]
+                   for k in range(plan.n_turns) if (plan.turn_of_frame == k).any()]
+    info = {"count": n_countable, "drive": drive, "frames": len(plan.poses_scene),
+            "passes": int(plan.pass_of_frame.max()) + 1,
+            "turn_frames": turn_frames, "drift_m": mp.drift_m,
+            "max_drift_offset_m": float(np.linalg.norm(drift, axis=1).max()) if len(plan.poses_scene) else 0.0,
+            "min_observations": cfg.counting.min_observations, "min_visible_px": mp.min_visible_px,
+            "depth_gate_m": list(gate), "lidar_scans": int(len(lidar_t)), "seed": seed}
+    (stage / "gt_count.json").write_text(json.dumps(info, indent=2) + "\n")
+
+
+def _lidar_mount(sim) -> np.ndarray:
+    """``T_base_from_lidar``: the LiDAR at the camera's height above the base."""
+    return make_T(t=np.array([0.0, 0.0, sim.camera_height_m]))
+
+
+def _render_frames(cfg, seed: int, plan: Drive, row, state, writer, lidar: _LidarPlan, T_world_scene: np.ndarray,
+                   progress) -> tuple[dict, list, object]:
+    """Render every image (written by ``writer``) and cast the LiDAR scans that fall between them. Returns the
+    frames in which each fruit is countable (at least ``min_visible_px`` pixels, mean depth inside the fruit gate),
+    the per-frame boxes and scores of the visible fruits, and the scans' voxel accumulator (world frame, drifted)."""
+    from ..segmentation.base import detections_from_label_image
+    from . import _VoxelAccumulator, _rng
+    from . import scene as sc
+    from .render import NoiseModel, Renderer
+
+    sim, mp = cfg.simulation, cfg.multipass
+    width, height, K = sc.intrinsics(sim)
+    T_base_cam = sc.base_from_camera(sim)
+    T_base_lidar = _lidar_mount(sim)
+    T_scene_world = np.linalg.inv(T_world_scene)
+    noise = NoiseModel.from_config(sim)
+    renderer = Renderer(sc.static_parts(row) + sc.dynamic_parts(state), width, height, K)
+    gate = (cfg.dataset.depth_min_m, cfg.dataset.depth_max_m)
+    dirs = lidar_directions(mp) if mp.lidar else None
+    vox = _VoxelAccumulator(mp.lidar_voxel_m)
+    scan_rng = _rng(seed, 7, 0)
+    countable_frames: dict[int, int] = {}
+    boxes = []
+    j, F = 0, len(plan.poses_scene)
+    for i in range(F):
+        T_scene_cam = plan.poses_scene[i] @ T_base_cam
+        r = renderer.render(T_scene_cam)
+        ids, counts = np.unique(r.instance_ids[r.instance_ids > 0], return_counts=True)
+        for fid, n in zip(ids.tolist(), counts.tolist()):
+            if n < mp.min_visible_px:
+                continue
+            dd = r.depth_m[r.instance_ids == fid]
+            if gate[0] < float(dd.mean()) < gate[1]:
+                countable_frames[fid] = countable_frames.get(fid, 0) + 1
+        det, _ = detections_from_label_image(r.instance_ids, min_pixels=mp.min_visible_px)
+        boxes.append((det.boxes_xyxy, det.scores))
+        writer.frame(i, r, noise, _rng(seed, 5, 0, i), renderer, T_scene_cam, False)
+        while j < len(lidar.times) and lidar.times[j] < plan.times[i] + 0.5 / mp.fps:
+            T_scene_lidar = T_scene_world @ lidar.T_world_true[j] @ T_base_lidar
+            pts = cast_scan(renderer, T_scene_lidar, dirs, mp.lidar_range_m, mp.lidar_noise_m, scan_rng)
+            pts_world = pts @ T_world_scene[:3, :3].T + T_world_scene[:3, 3] + lidar.drift_m[j]
+            vox.add(pts_world, np.zeros(len(pts_world), np.int64), np.zeros((len(pts_world), 3), np.uint8))
+            j += 1
+        if progress is not None:
+            progress(i + 1, F)
+    return countable_frames, boxes, vox
+
+
+def _write_lidar(ld: Path, vox, lidar: _LidarPlan, T_base_cam: np.ndarray, T_base_lidar: np.ndarray) -> None:
+    """Input B of ``count``: the LiDAR map, the drifted LiDAR poses (TUM and KITTI), their times and the
+    calibration camera-from-LiDAR."""
+    from ..counting.lidar_io import write_point_map, write_tum_poses
+    from ..io import format_kitti_poses
+
+    ld.mkdir()
+    write_point_map(ld / "map.ply", vox.result()[0])
+    T_est = _apply_offsets(lidar.T_world_true, lidar.drift_m) @ T_base_lidar
+    write_tum_poses(ld / "poses_tum.txt", lidar.times, T_est)
+    (ld / "poses_kitti.txt").write_text(format_kitti_poses(T_est))
+    (ld / "times.txt").write_text("".join(f"{t:.6f}\n" for t in lidar.times))
+    T_cam_lidar = np.linalg.inv(T_base_cam) @ T_base_lidar
+    (ld / "T_cam_from_lidar.txt").write_text("".join(" ".join(f"{v:.12g}" for v in rr) + "\n" for rr in T_cam_lidar))
+
+
+def _write_count_truth(stage: Path, cfg, state, countable_frames: dict, T_world_scene: np.ndarray) -> int:
+    """gt_counting.csv (every fruit, its countable frames and whether it counts: N_min of them) and
+    gt_density.csv of the countable fruits; returns their number."""
+    from ..counting.density import density_grid, grid_to_csv
+
     n_min = cfg.counting.min_observations
     lines = ["id,x,y,z,diameter_m,row,frames_countable,countable"]
     countable_pos = []
@@ -337,13 +390,6 @@ def _render_drive(stage: Path, cfg, drive: str, seed: int, plan: Drive, progress
         lines.append(f"{f.id},{c[0]:.6f},{c[1]:.6f},{c[2]:.6f},{f.diameter_m:.6f},{f.row},{nf},{int(ok)}")
     (stage / "gt_counting.csv").write_text("\n".join(lines) + "\n")
     cpos = np.array(countable_pos).reshape(-1, 3)
-    grid = density_grid(cpos, cfg.counting.cell_size_m, cfg.counting.up_axis)
-    (stage / "gt_density.csv").write_text(grid_to_csv(grid))
-    turn_frames = [[int(np.flatnonzero(plan.turn_of_frame == k)[0]), int(np.flatnonzero(plan.turn_of_frame == k)[-1])]
-                   for k in range(plan.n_turns) if (plan.turn_of_frame == k).any()]
-    info = {"count": int(len(cpos)), "drive": drive, "frames": F, "passes": int(plan.pass_of_frame.max()) + 1,
-            "turn_frames": turn_frames, "drift_m": mp.drift_m,
-            "max_drift_offset_m": float(np.linalg.norm(drift, axis=1).max()) if F else 0.0,
-            "min_observations": n_min, "min_visible_px": mp.min_visible_px, "depth_gate_m": list(gate),
-            "lidar_scans": int(len(lidar_t)), "seed": seed}
-    (stage / "gt_count.json").write_text(json.dumps(info, indent=2) + "\n")
+    (stage / "gt_density.csv").write_text(grid_to_csv(density_grid(cpos, cfg.counting.cell_size_m,
+                                                                   cfg.counting.up_axis)))
+    return int(len(cpos))
