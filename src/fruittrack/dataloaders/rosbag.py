@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -171,6 +171,54 @@ class _Msg:
         return (self.time_ns, self.dup)
 
 
+def _open_reader(root: Path):
+    """A rosbags ``AnyReader`` on a ROS 1 .bag file or a ROS 2 bag folder (or its .mcap / .db3 file), opened."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    if not root.exists():
+        raise InputError(root, "missing; expected a ROS 1 .bag file or a ROS 2 bag folder")
+    ros2_file = root.suffix in (".mcap", ".db3") and (root.parent / "metadata.yaml").is_file()
+    try:
+        reader = AnyReader([root.parent if ros2_file else root], default_typestore=get_typestore(Stores.LATEST))
+        reader.open()
+    except Exception as e:  # rosbags raises its own error types for unreadable bags
+        raise InputError(root, f"not a readable ROS bag ({type(e).__name__}: {e})") from None
+    return reader
+
+
+@dataclass
+class _Index:
+    """What the index pass of :class:`BagSequence` collects: image messages (stamps only), camera infos per topic,
+    /tf transforms, odometry per topic, RealSense depth units and extrinsics."""
+
+    rgb: list = field(default_factory=list)
+    depth: list = field(default_factory=list)
+    infos: dict = field(default_factory=dict)
+    tfs: list = field(default_factory=list)  # (static, stamp ns, parent, child, T_parent_from_child)
+    odo: dict = field(default_factory=dict)
+    units: float | None = None
+    rs_ext: dict = field(default_factory=dict)
+
+    def add(self, c, msg) -> None:
+        if c.msgtype == INFO:
+            self.infos.setdefault(c.topic, msg)
+        elif c.msgtype == TRANSFORM:
+            self.rs_ext.setdefault(c.topic, _pose_T(msg.translation, msg.rotation))
+        elif c.msgtype == TF:
+            static = "static" in c.topic
+            for tr in msg.transforms:
+                self.tfs.append((static, _stamp_ns(tr.header), tr.header.frame_id.lstrip("/"),
+                                 tr.child_frame_id.lstrip("/"), _pose_T(tr.transform.translation,
+                                                                        tr.transform.rotation)))
+        elif c.msgtype == ODOMETRY:
+            self.odo.setdefault(c.topic, []).append((_stamp_ns(msg.header), msg.header.frame_id.lstrip("/"),
+                                                     msg.child_frame_id.lstrip("/"),
+                                                     _pose_T(msg.pose.pose.position, msg.pose.pose.orientation)))
+        elif self.units is None:
+            self.units = float(msg.data)
+
+
 class BagSequence:
     """A ROS 1 / ROS 2 bag read lazily. See the module docstring."""
 
@@ -180,32 +228,44 @@ class BagSequence:
                  tolerance_s: float = 0.02, pairing: str = "in_order", rgb_topic: str | None = None,
                  depth_topic: str | None = None, info_topic: str | None = None, pose_topic: str | None = None,
                  base_frame: str | None = None, camera_frame: str | None = None):
-        from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
-
         self.root = Path(path)
-        if not self.root.exists():
-            raise InputError(self.root, "missing; expected a ROS 1 .bag file or a ROS 2 bag folder")
-        paths = [self.root.parent if self.root.suffix in (".mcap", ".db3") and (self.root.parent / "metadata.yaml").is_file() else self.root]
-        try:
-            self._reader = AnyReader(paths, default_typestore=get_typestore(Stores.LATEST))
-            self._reader.open()
-        except Exception as e:  # rosbags raises its own error types for unreadable bags
-            raise InputError(self.root, f"not a readable ROS bag ({type(e).__name__}: {e})") from None
+        self._reader = _open_reader(self.root)
         # Instance masks of a bag's frames (named by frame number): beside it, or segmentation.masks_dir.
         self.masks_dir = (self.root.parent / f"{self.root.stem}_instances_masks" if self.root.is_file()
                           else self.root / "instances_masks")
         self._lock = threading.Lock()
         self._stream = None
-        conns = self._reader.connections
-        by_topic = {}
-        for c in conns:
+        by_topic: dict[str, list] = {}
+        for c in self._reader.connections:
             by_topic.setdefault(c.topic, []).append(c)
         self.topics = {t: cs[0].msgtype for t, cs in by_topic.items()}
         self._rgb_topic, self._depth_topic = self._pick_image_topics(by_topic, rgb_topic, depth_topic)
         self._rgb_conns, self._depth_conns = by_topic[self._rgb_topic], by_topic[self._depth_topic]
         self._rgb_type, self._depth_type = self.topics[self._rgb_topic], self.topics[self._depth_topic]
         self.info_topic = self._pick_info_topic(by_topic, info_topic)
+        self.depth_info_topic = self._pick_info_topic(by_topic, None, self._depth_topic) if self.info_topic else None
+        index = self._index(self._side_connections(by_topic, pose_topic))
+        # Depth per metre of 16-bit depth: --set dataset.depth_scale, a RealSense viewer bag's Depth Units, or mm.
+        scale = float(depth_scale) if depth_scale else (1.0 / index.units if index.units else 1000.0)
+        pairs = self._pair(index.rgb, index.depth, tolerance_s, pairing)
+        idx = selection.indices(len(pairs))
+        self._pairs = [pairs[k] for k in idx]
+        self.stems = [f"{k:06d}" for k in idx]
+        self.timestamps = np.array([r.stamp_ns * 1e-9 for r, _ in self._pairs])
+        self._depth_scale = scale
+        self.camera_frame = (camera_frame or self._rgb_frame_id or "").lstrip("/")
+        tree = _TfTree(index.tfs)
+        T_base_from_cam, base = tree.static_chain(self.camera_frame, base_frame)
+        self.camera = self._camera(index.infos.get(self.info_topic), T_base_from_cam, scale)
+        self._registration = self._depth_registration(index.infos.get(self.depth_info_topic), tree, index.rs_ext)
+        self.base_frame = base
+        self.poses = self._poses(tree, index.odo, base)
+        self.gt_poses = None
+
+    def _side_connections(self, by_topic: dict, pose_topic: str | None) -> list:
+        """The connections read besides the images: camera infos, poses (/tf, or nav_msgs/Odometry topics),
+        RealSense viewer extrinsics and depth units."""
+        conns = self._reader.connections
         pose_conns = []
         if TF in self.topics.values() and pose_topic in (None, "tf"):
             pose_conns = [c for c in conns if c.msgtype == TF]
@@ -216,21 +276,21 @@ class BagSequence:
                                             f"(Odometry topics: {odo_topics or 'none'})")
             odo_topics = [pose_topic]
         pose_conns += [c for t in odo_topics for c in by_topic[t]]
-        self.depth_info_topic = self._pick_info_topic(by_topic, None, self._depth_topic) if self.info_topic else None
         info_conns = [c for t in {self.info_topic, self.depth_info_topic} - {None} for c in by_topic[t]]
         rs_tf = [c for c in conns if c.msgtype == TRANSFORM and "/tf/" in c.topic]
         depth_units = [c for c in conns if c.topic.endswith("Depth Units/value")]  # RealSense viewer bags
+        return info_conns + pose_conns + depth_units + rs_tf
 
-        # The index pass: one read of the image topics' messages (header stamps only kept) and the rest.
-        rgb, depth, infos, tfs, odo, units, rs_ext = [], [], {}, [], {}, None, {}
+    def _index(self, side_connections: list) -> "_Index":
+        """The index pass: one read of the image topics' messages (header stamps only kept) and the rest."""
+        ix = _Index()
         rgb_ids = {c.id for c in self._rgb_conns}
         depth_ids = {c.id for c in self._depth_conns}
         self._rgb_frame_id = self._depth_frame_id = None
         ros2, checked = bool(self._reader.is2), set()
-        for c, t, raw in self._reader.messages(connections=self._rgb_conns + self._depth_conns + info_conns
-                                               + pose_conns + depth_units + rs_tf):
+        for c, t, raw in self._reader.messages(connections=self._rgb_conns + self._depth_conns + side_connections):
             if c.id in rgb_ids or c.id in depth_ids:
-                lst = rgb if c.id in rgb_ids else depth
+                lst = ix.rgb if c.id in rgb_ids else ix.depth
                 dup = lst[-1].dup + 1 if lst and lst[-1].time_ns == t else 0
                 if c.id in checked:  # the image itself is read later, when its frame is asked for
                     stamp = _raw_stamp_ns(raw, ros2)
@@ -244,27 +304,14 @@ class BagSequence:
                     else:
                         self._depth_frame_id = self._depth_frame_id or msg.header.frame_id
                 lst.append(_Msg(t, dup, stamp))
-                continue
-            msg = self._reader.deserialize(raw, c.msgtype)
-            if c.msgtype == INFO:
-                infos.setdefault(c.topic, msg)
-            elif c.msgtype == TRANSFORM:
-                rs_ext.setdefault(c.topic, _pose_T(msg.translation, msg.rotation))
-            elif c.msgtype == TF:
-                static = "static" in c.topic
-                for tr in msg.transforms:
-                    tfs.append((static, _stamp_ns(tr.header), tr.header.frame_id.lstrip("/"),
-                                tr.child_frame_id.lstrip("/"), _pose_T(tr.transform.translation, tr.transform.rotation)))
-            elif c.msgtype == ODOMETRY:
-                odo.setdefault(c.topic, []).append((_stamp_ns(msg.header), msg.header.frame_id.lstrip("/"),
-                                                    msg.child_frame_id.lstrip("/"),
-                                                    _pose_T(msg.pose.pose.position, msg.pose.pose.orientation)))
-            elif units is None:
-                units = float(msg.data)
-        if not rgb or not depth:
-            raise InputError(self.root, f"no messages on {self._rgb_topic if not rgb else self._depth_topic}")
-        # Depth per metre of 16-bit depth: --set dataset.depth_scale, a RealSense viewer bag's Depth Units, or mm.
-        scale = float(depth_scale) if depth_scale else (1.0 / units if units else 1000.0)
+            else:
+                ix.add(c, self._reader.deserialize(raw, c.msgtype))
+        if not ix.rgb or not ix.depth:
+            raise InputError(self.root, f"no messages on {self._rgb_topic if not ix.rgb else self._depth_topic}")
+        return ix
+
+    def _pair(self, rgb: list, depth: list, tolerance_s: float, pairing: str) -> list:
+        """(colour, depth) message pairs by header stamp (:func:`~.tum.pair_times`)."""
         t_rgb = np.array([m.stamp_ns for m in rgb], dtype=np.float64) * 1e-9
         t_depth = np.array([m.stamp_ns for m in depth], dtype=np.float64) * 1e-9
         pairs = pair_times(t_rgb, t_depth, tolerance_s, pairing)
@@ -273,19 +320,7 @@ class BagSequence:
                                         f"{self._rgb_topic} message; raise input.sync_tolerance_s if the clocks differ")
         log.info("%s: colour %s (%d), depth %s (%d), %d pairs", self.root, self._rgb_topic, len(rgb),
                  self._depth_topic, len(depth), len(pairs))
-        idx = selection.indices(len(pairs))
-        self._pairs = [(rgb[pairs[k][0]], depth[pairs[k][1]]) for k in idx]
-        self.stems = [f"{k:06d}" for k in idx]
-        self.timestamps = np.array([r.stamp_ns * 1e-9 for r, _ in self._pairs])
-        self._depth_scale = scale
-        self.camera_frame = (camera_frame or self._rgb_frame_id or "").lstrip("/")
-        tree = _TfTree(tfs)
-        T_base_from_cam, base = tree.static_chain(self.camera_frame, base_frame)
-        self.camera = self._camera(infos.get(self.info_topic), T_base_from_cam, scale)
-        self._registration = self._depth_registration(infos.get(self.depth_info_topic), tree, rs_ext)
-        self.base_frame = base
-        self.poses = self._poses(tree, odo, base)
-        self.gt_poses = None
+        return [(rgb[i], depth[j]) for i, j in pairs]
 
     def describe_topics(self) -> str:
         """One line: which topics the reader took (``fruittrack check`` prints it)."""
