@@ -139,11 +139,9 @@ def evaluate_detection(matches: Sequence[FrameMatch]) -> DetectionResult:
 # --------------------------------------------------------------------------------------------- association
 
 
-@dataclass(frozen=True)
-class AssociationResult:
-    """Table III "Association": per matched detection of a GT fruit matched before (in any earlier frame, so a fruit
-    re-seen after a gap counts), TP when its predicted id equals the id last predicted for that fruit, else FN.
-    FP is zero by definition (Lobefaro et al. 2025, Sec. IV-D); F1 = 2TP/(2TP+FN)."""
+class _AssociationScores:
+    """Recall and F1 of an association count without false positives (Lobefaro et al. 2025, Sec. IV-D:
+    F1 = 2TP / (2TP + FN)); ``tp`` and ``fn`` are fields of the result."""
 
     tp: int
     fn: int
@@ -155,6 +153,16 @@ class AssociationResult:
     @property
     def f1(self) -> Optional[float]:
         return _ratio(2 * self.tp, 2 * self.tp + self.fn)
+
+
+@dataclass(frozen=True)
+class AssociationResult(_AssociationScores):
+    """Table III "Association": per matched detection of a GT fruit matched before (in any earlier frame, so a fruit
+    re-seen after a gap counts), TP when its predicted id equals the id last predicted for that fruit, else FN.
+    FP is zero by definition (Lobefaro et al. 2025, Sec. IV-D); F1 = 2TP/(2TP+FN)."""
+
+    tp: int
+    fn: int
 
     def to_dict(self) -> dict:
         return {"tp": self.tp, "fn": self.fn, "recall": self.recall, "f1": self.f1}
@@ -197,7 +205,7 @@ def pred_to_gt_mapping(matches: Sequence[FrameMatch]) -> dict[int, int]:
 
 
 @dataclass(frozen=True)
-class InterAssociationResult:
+class InterAssociationResult(_AssociationScores):
     """Table IV "Association": for each matched detection in the current session of a GT fruit present in the
     reference mapping (GT id -> predicted id of the reference run), TP if the predicted id equals the reference's,
     else FN. Detections of fruits absent from the mapping (new in this session, or never detected in the reference)
@@ -209,14 +217,6 @@ class InterAssociationResult:
     reference_fruits: int  # size of the reference mapping
     fruits_evaluated: int  # distinct GT fruits with at least one counted detection
     new_fruits: int  # distinct matched GT fruits absent from the reference mapping
-
-    @property
-    def recall(self) -> Optional[float]:
-        return _ratio(self.tp, self.tp + self.fn)
-
-    @property
-    def f1(self) -> Optional[float]:
-        return _ratio(2 * self.tp, 2 * self.tp + self.fn)
 
     def to_dict(self) -> dict:
         return {"tp": self.tp, "fn": self.fn, "recall": self.recall, "f1": self.f1, "ignored": self.ignored,
