@@ -79,7 +79,8 @@ def _sha(obj) -> str:
 
 def simulator_source_hash() -> str:
     h = hashlib.sha1()
-    for p in sorted((ROOT / "src" / "fruittrack" / "simulation").glob("*.py")):
+    # multipass.py renders the counting drives (simulate-field), never these scenes
+    for p in sorted(q for q in (ROOT / "src" / "fruittrack" / "simulation").glob("*.py") if q.name != "multipass.py"):
         h.update(p.name.encode())
         h.update(p.read_bytes())
     # the simulation's own settings (their defaults), not the whole config file: other sections do not change it
