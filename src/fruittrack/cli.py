@@ -206,6 +206,12 @@ def simulate_cmd(out: Path, sessions: int, seed: int, frames, regime, scene: str
         click.echo(f"wrote {p}")
 
 
+# map and associate: one PLY per fruit (measurement.export_fruits; the flag only ever turns it on)
+export_fruits_option = click.option(
+    "--export-fruits", is_flag=True, help="Also write fruits/<id>.ply: each fruit's own map points and colours, "
+    "world frame (for shape completion tools).")
+
+
 @cli.command("map")
 @click.argument("seq", type=click.Path(path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Output folder.")
@@ -216,13 +222,15 @@ def simulate_cmd(out: Path, sessions: int, seed: int, frames, regime, scene: str
 @click.option("--poses", type=click.Choice(["icp", "given"]), default=None,
               help="icp: estimate poses; given: use the sequence's poses.txt.")
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
+@export_fruits_option
 @config_options
 @input_options
-def map_cmd(seq: Path, out: Path, segmenter, model, poses, overwrite: bool, cfg) -> None:
+def map_cmd(seq: Path, out: Path, segmenter, model, poses, overwrite: bool, export_fruits: bool, cfg) -> None:
     """Map one session SEQ into an instance-labelled 3D map in OUT."""
     from .pipeline import run_map
 
     _apply_shortcuts(cfg, segmenter, model, poses)
+    cfg.measurement.export_fruits |= export_fruits
     _check_output(out, overwrite, ("the input sequence SEQ", seq), ("the --model file", model))
     result = run_map(seq, out, cfg, overwrite=overwrite, progress=progress("map", _quiet()))
     click.echo(result.summary_line())
@@ -237,14 +245,16 @@ def map_cmd(seq: Path, out: Path, segmenter, model, poses, overwrite: bool, cfg)
 @click.option("--global-registration/--no-global-registration", default=None,
               help="Also try FPFH + RANSAC global registration when no start hypothesis fits (default: on).")
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
+@export_fruits_option
 @config_options
 @input_options
 def associate_cmd(ref: Path, cur: Path, out: Path, segmenter, model, global_registration, overwrite: bool,
-                  cfg) -> None:
+                  export_fruits: bool, cfg) -> None:
     """Align session CUR to the map REF (an output of map or associate) and keep the fruits' ids."""
     from .pipeline import run_associate
 
     _apply_shortcuts(cfg, segmenter, model, None)
+    cfg.measurement.export_fruits |= export_fruits
     if global_registration is not None:
         cfg.alignment.global_registration = global_registration
     _check_output(out, overwrite, ("the reference REF", ref), ("the current session CUR", cur),

@@ -251,6 +251,27 @@ class MappingConfig:
 
 
 @dataclass
+class MeasurementConfig:
+    """Per-fruit size from the map (:mod:`fruittrack.fruit_size`): a robust sphere fitted to each fruit's own map
+    points (the voxels that carry its id). Where the fit is not trusted, ``fruits.csv``'s ``diameter_m`` is the
+    silhouette estimate and its ``quality`` column says why."""
+
+    # Fewest map points (voxels of mapping.voxel_size_m) for a sphere fit: 4 parameters, and several points per
+    # parameter before a robust fit can set outliers aside. Fewer: quality few_points.
+    min_points: PosInt = 12
+    # Largest standard error of the fitted radius, as a fraction of it, for quality ok (else partial): 0.05 keeps
+    # the 2-sigma interval within the 10 % a grower reads as a size class. Raise it to accept flatter caps.
+    max_radius_rel_std: Pos = 0.05
+    # Huber's tuning constant in units of the robust residual scale (Holland & Welsch 1977: 1.345 = 95 %
+    # efficiency under Gaussian noise).
+    huber_k: Pos = 1.345
+    # Gauss-Newton iterations of the robust refinement (it converges in a few on a fruit's cap).
+    max_iterations: PosInt = 30
+    # Write fruits/<id>.ply, each fruit's own map points with colours in the world frame (--export-fruits).
+    export_fruits: bool = False
+
+
+@dataclass
 class AlignmentConfig:
     # Stable features (Sec. III-D): reference-map points in this band along the world up axis (plant bases, pots,
     # pipes). The authors' code uses z in [0.0, 1.2] m.
@@ -836,6 +857,7 @@ class Config:
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    measurement: MeasurementConfig = field(default_factory=MeasurementConfig)
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
     association: AssociationConfig = field(default_factory=AssociationConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)

@@ -5,7 +5,13 @@
   world_from_base, ``fruit_ids (M,) int32``, ``fruit_centroids (M,3)``, ``fruit_hue_deg (M,)``, ``stems (F,)``,
   ``far_points (K,3) float32``: what the odometry registered beyond the fruit gate (one point per ICP voxel), the
   static anchors of a later ``associate``.
-- ``poses.txt`` (KITTI), ``fruits.csv`` (``id,x,y,z,n_observations,first_frame,last_frame,diameter_m``).
+- ``poses.txt`` (KITTI), ``fruits.csv`` (``id,x,y,z,n_observations,first_frame,last_frame,diameter_m,volume_m3,
+  n_views,quality,hue_deg``; :mod:`fruittrack.fruit_size`): ``diameter_m`` is the sphere fit to the fruit's own
+  map points where ``quality`` is ``ok``, else the silhouette estimate (:mod:`fruittrack.instances` rule 4);
+  ``volume_m3`` the sphere of that diameter; ``n_views`` the frames that saw the fruit; ``hue_deg`` the circular
+  mean hue of its map points (``map.npz``'s ``fruit_hue_deg`` is the hue of its median mask colour, which the
+  association's ripening order uses). Files of older versions end at ``diameter_m`` and still read.
+- ``fruits/<id>.ply`` (``--export-fruits``): each fruit's own map points, xyz float32 and colours, world frame.
 - ``masks/<stem>.png``: uint16 tracked ids per frame (0 = background), written by the pipeline.
 - ``config.yaml`` (resolved), ``summary.json``.
 """
@@ -24,6 +30,8 @@ from .errors import InputError, OutputError
 from .io import format_kitti_poses, import_open3d
 
 FRUITS_HEADER = ["id", "x", "y", "z", "n_observations", "first_frame", "last_frame", "diameter_m"]
+# The measurement columns (issue 16); a fruits.csv without them (older versions) still reads.
+MEASUREMENT_HEADER = ["volume_m3", "n_views", "quality", "hue_deg"]
 BACKGROUND_ID = 0
 # The map.ply of a map without points (the same properties as Open3D writes for a non-empty one).
 EMPTY_PLY = (b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
@@ -40,11 +48,18 @@ class FruitTable:
     last_frame: np.ndarray  # (M,)
     diameter_m: np.ndarray  # (M,)
     hue_deg: np.ndarray | None = None  # (M,) ripeness hue (tracking.ripeness_hue_deg), kept in map.npz
+    # The measurement (fruit_size; None when read from an older fruits.csv):
+    volume_m3: np.ndarray | None = None  # (M,)
+    n_views: np.ndarray | None = None  # (M,) frames that saw the fruit
+    quality: np.ndarray | None = None  # (M,) str: fruit_size.QUALITIES
+    hue_mean_deg: np.ndarray | None = None  # (M,) circular mean hue of its map points: fruits.csv's hue_deg
+    view_frames: list | None = None  # M int arrays: the frames that saw each fruit (not written)
 
     @staticmethod
     def empty() -> "FruitTable":
         z = np.zeros(0, np.int64)
-        return FruitTable(z.copy(), np.zeros((0, 3)), z.copy(), z.copy(), z.copy(), np.zeros(0), np.zeros(0))
+        return FruitTable(z.copy(), np.zeros((0, 3)), z.copy(), z.copy(), z.copy(), np.zeros(0), np.zeros(0),
+                          view_frames=[])
 
     @staticmethod
     def from_fruits(fruits: list) -> "FruitTable":
@@ -59,7 +74,8 @@ class FruitTable:
                           np.array([t.first_frame for t in fruits], np.int64),
                           np.array([t.last_frame for t in fruits], np.int64),
                           np.array([t.diameter() for t in fruits]),
-                          np.array([t.hue_deg() for t in fruits], dtype=np.float64))
+                          np.array([t.hue_deg() for t in fruits], dtype=np.float64),
+                          view_frames=[np.unique(np.asarray(t.frames, np.int64)) for t in fruits])
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -67,11 +83,16 @@ class FruitTable:
     def to_csv(self) -> str:
         buf = _io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
-        w.writerow(FRUITS_HEADER)
+        measured = self.quality is not None
+        w.writerow(FRUITS_HEADER + (MEASUREMENT_HEADER if measured else []))
         for k in range(len(self.ids)):
             x, y, z = self.centroids[k]
-            w.writerow([int(self.ids[k]), f"{x:.6f}", f"{y:.6f}", f"{z:.6f}", int(self.n_observations[k]),
-                        int(self.first_frame[k]), int(self.last_frame[k]), f"{self.diameter_m[k]:.6f}"])
+            row = [int(self.ids[k]), f"{x:.6f}", f"{y:.6f}", f"{z:.6f}", int(self.n_observations[k]),
+                   int(self.first_frame[k]), int(self.last_frame[k]), f"{self.diameter_m[k]:.6f}"]
+            if measured:
+                row += [f"{self.volume_m3[k]:.6e}", int(self.n_views[k]), str(self.quality[k]),
+                        f"{self.hue_mean_deg[k]:.3f}"]
+            w.writerow(row)
         return buf.getvalue()
 
 
@@ -96,9 +117,25 @@ def read_fruits_csv(path: Path) -> FruitTable:
             np.array([int(r["first_frame"]) for r in rows], np.int64),
             np.array([int(r["last_frame"]) for r in rows], np.int64),
             np.array([float(r["diameter_m"]) for r in rows]),
+            **_read_measurement(rows, header),
         )
     except (KeyError, ValueError, TypeError):
-        raise InputError(path, f"expected a CSV with header {','.join(FRUITS_HEADER)}") from None
+        raise InputError(path, f"expected a CSV with header {','.join(FRUITS_HEADER)}"
+                               f"[,{','.join(MEASUREMENT_HEADER)}]") from None
+
+
+def _read_measurement(rows: list, header: list) -> dict:
+    """The measurement columns of a fruits.csv that has them all (FruitTable fields), else nothing."""
+    if any(h not in header for h in MEASUREMENT_HEADER):
+        return {}
+    from .fruit_size import QUALITIES
+
+    quality = np.array([r["quality"] for r in rows], dtype=str)
+    if not np.isin(quality, QUALITIES).all():
+        raise ValueError("unknown quality")
+    return {"volume_m3": np.array([float(r["volume_m3"]) for r in rows]),
+            "n_views": np.array([int(r["n_views"]) for r in rows], np.int64), "quality": quality,
+            "hue_mean_deg": np.array([float(r["hue_deg"]) for r in rows])}
 
 
 @dataclass

@@ -18,7 +18,8 @@ from .errors import AlignmentError
 from .geometry import transform
 from .io import Sequence, atomic_output_dir, read_label_png, write_label_png
 from .mapping import apply_lut
-from .outputs import FruitTable, MapProducts, read_map_output, write_map_products
+from .fruit_size import group_by_label
+from .outputs import FruitTable, MapProducts, read_map_output, write_labelled_ply, write_map_products
 from .session import (IcpPoses, Progress, SessionRun, StageTimer, frame_points, icp_input, make_pose_source,
                       observe_frame, run_session)
 from .tracking import SessionResult, Tracker
@@ -100,10 +101,16 @@ def write_outputs(stage: Path, run: SessionRun, seq: Sequence, fruits: FruitTabl
     points, colors, labels = run.voxel_map.extract()
     if len(fruits) == 0:
         log.warning("%s: no fruit was found in any frame; writing an empty map", seq.root)
+    with run.timer("measurement"):
+        members = group_by_label(labels, fruits.ids)
+        fruits = measure_fruits(fruits, points, colors, members, run.poses @ seq.camera.T_base_from_cam,
+                                cfg.measurement)
     products = MapProducts(points, colors, labels, run.poses, list(seq.stems), fruits,
                            {"far_points": run.far_points.astype(np.float32)})
     with run.timer("outputs"):
         write_map_products(stage, products)
+        if cfg.measurement.export_fruits:
+            export_fruit_clouds(stage / "fruits", fruits.ids, points, colors, members)
         (stage / "config.yaml").write_text(dump_yaml(cfg, resolve(cfg, run.gate_only)))
         view = View.from_poses(run.poses @ seq.camera.T_base_from_cam)
         write_png(stage / "map.png", render_map(points, labels, view, colors))
@@ -111,6 +118,38 @@ def write_outputs(stage: Path, run: SessionRun, seq: Sequence, fruits: FruitTabl
                        run.odometry_failures, {**result_extra, "derived": resolve(cfg, run.gate_only)})
     (stage / "summary.json").write_text(json.dumps(result.summary(), indent=2) + "\n")
     return result, products
+
+
+def measure_fruits(fruits: FruitTable, points: np.ndarray, colors: np.ndarray, members: list,
+                   T_world_from_cam: np.ndarray, m) -> FruitTable:
+    """The fruit table with its measurement (:mod:`fruittrack.fruit_size`, settings ``m`` = ``cfg.measurement``):
+    each fruit's sphere fit to its own map points ``points[members[k]]`` seen from the camera positions of the
+    frames that saw it (``T_world_from_cam (F,4,4)``), the silhouette diameter where the fit is not trusted, the
+    sphere's volume, the number of views and the circular mean hue of its points."""
+    from dataclasses import replace
+
+    from .fruit_size import circular_mean_hue_deg, measure_fruit, sphere_volume_m3
+
+    diam, quality, hue, views = [], [], [], []
+    for k, idx in enumerate(members):
+        frames = fruits.view_frames[k] if fruits.view_frames is not None else np.zeros(0, np.int64)
+        size = measure_fruit(points[idx], T_world_from_cam[frames, :3, 3], float(fruits.diameter_m[k]),
+                             m.min_points, m.max_radius_rel_std, m.huber_k, m.max_iterations)
+        diam.append(size.diameter_m)
+        quality.append(size.quality)
+        hue.append(circular_mean_hue_deg(colors[idx]))
+        views.append(len(frames))
+    diam = np.array(diam, np.float64)
+    return replace(fruits, diameter_m=diam, volume_m3=sphere_volume_m3(diam), n_views=np.array(views, np.int64),
+                   quality=np.array(quality, dtype=str), hue_mean_deg=np.array(hue, np.float64))
+
+
+def export_fruit_clouds(folder: Path, ids: np.ndarray, points: np.ndarray, colors: np.ndarray, members: list) -> None:
+    """``fruits/<id>.ply``: each fruit's own map points with their colours, world frame (``--export-fruits``), in
+    the labelled-PLY format of ``map.ply`` with the fruit's id on every point."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for fid, idx in zip(ids.tolist(), members):
+        write_labelled_ply(folder / f"{fid}.ply", points[idx], colors[idx], np.full(len(idx), fid, np.int64))
 
 
 def run_map(seq_dir: Path, out: Path, cfg: Config, overwrite: bool = False, progress: Progress = None) -> RunResult:

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from .fruit_size import hue_deg_of_rgb
 from .geometry import box_iou
 
 if TYPE_CHECKING:
@@ -24,19 +25,9 @@ log = logging.getLogger(__name__)
 
 
 def ripeness_hue_deg(rgb: np.ndarray) -> float:
-    """Hue in degrees on the ripening scale of peppers, apples and tomatoes: green 120, yellow 60, orange 30,
-    red 0; purplish reds (hue above 300) continue below 0. Ripening only ever lowers it."""
-    r, g, b = (np.asarray(rgb, dtype=np.float64) / 255.0).reshape(3)
-    mx, mn = max(r, g, b), min(r, g, b)
-    if mx - mn < 1e-6:
-        return float("nan")
-    if mx == r:
-        h = 60.0 * (((g - b) / (mx - mn)) % 6.0)
-    elif mx == g:
-        h = 60.0 * ((b - r) / (mx - mn) + 2.0)
-    else:
-        h = 60.0 * ((r - g) / (mx - mn) + 4.0)
-    return float(h - 360.0 if h > 300.0 else h)
+    """Hue in degrees of one colour on the ripening scale (:func:`fruittrack.fruit_size.hue_deg_of_rgb`: green 120,
+    yellow 60, orange 30, red 0, purplish reds below 0; NaN for a grey). Ripening only ever lowers it."""
+    return float(hue_deg_of_rgb(np.asarray(rgb, dtype=np.float64).reshape(1, 3))[0])
 
 
 def median_hue_deg(colors: list) -> float:
