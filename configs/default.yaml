@@ -73,6 +73,12 @@ tracking:
   merge_fragments: true
 mapping:
   voxel_size_m: 0.01
+measurement:
+  min_points: 12
+  max_radius_rel_std: 0.05
+  huber_k: 1.345
+  max_iterations: 30
+  export_fruits: false
 alignment:
   stable_min_m: 0.0
   stable_max_m: 1.2
