@@ -110,6 +110,29 @@ def run_scene(scene: str, seed: int, frames: int, baseline: bool) -> dict:
     return out
 
 
+def measurement_cpu_ms(map_dir: Path, repeats: int = 5) -> dict:
+    """CPU time (process_time) of the measurement stage redone on a finished map: grouping the map points by
+    fruit, the sphere fits, volumes and hues (``pipeline.measure_fruits``), best of ``repeats``. The frames that saw
+    each fruit are taken as first..last frame (the output does not keep them)."""
+    from dataclasses import replace
+
+    from fruittrack.config import load_config
+    from fruittrack.fruit_size import group_by_label
+    from fruittrack.outputs import read_map_output
+    from fruittrack.pipeline import measure_fruits
+
+    m = read_map_output(map_dir)
+    cfg = load_config(map_dir / "config.yaml")
+    f = replace(m.fruits, view_frames=[np.arange(a, b + 1) for a, b in zip(m.fruits.first_frame, m.fruits.last_frame)])
+    T_cam = m.poses  # the base poses stand in for the camera's: the same work
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.process_time()
+        measure_fruits(f, m.points, m.colors, group_by_label(m.labels, f.ids), T_cam, cfg.measurement)
+        best = min(best, time.process_time() - t0)
+    return {"fruits": len(f), "points": len(m.points), "frames": len(m.poses), "cpu_ms": round(1000 * best, 1)}
+
+
 def pooled(rows: list, key: str) -> dict:
     errs = []
     for r in rows:
@@ -165,7 +188,21 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--tag", default="")
+    ap.add_argument("--cpu", nargs="*", type=Path, default=None, metavar="MAP_DIR",
+                    help="Only time the measurement stage (CPU) on these map outputs and append to the results md.")
     args = ap.parse_args()
+    if args.cpu is not None:
+        load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+        lines = ["", f"CPU time of the measurement stage (`{' '.join(sys.argv)}`, load `{load}`; best of 5, "
+                 "process_time):", "", "| map | frames | fruits | map points | measurement CPU ms |", "|---|---|---|---|---|"]
+        for d in args.cpu:
+            c = measurement_cpu_ms(d)
+            lines.append(f"| {d.parent.name}/{d.name} | {c['frames']} | {c['fruits']} | {c['points']} | {c['cpu_ms']} |")
+        path = RESULTS / ("fruit_size" + (f"_{args.tag}" if args.tag else "") + ".md")
+        with open(path, "a") as fh:
+            fh.write("\n".join(lines) + "\n")
+        print("\n".join(lines))
+        return
     load0 = Path("/proc/loadavg").read_text().split()[:3]
     rows = []
     for scene in args.scenes.split(","):

@@ -20,6 +20,14 @@ Quality flags: ``ok`` (the fit is used), ``partial`` (points enough but the cap 
 its centre is in front of the surface), ``few_points`` (fewer points than a fit needs). Where the fit is not
 ``ok`` the caller keeps the silhouette estimate (:mod:`fruittrack.instances` rule 4).
 
+Known limits (benchmarks/results/fruit_size.md): the simulated fruits are lobed, blocky pepper shapes whose
+truth is the mean of their bounding-box extents, and a sphere fitted to their visible side is within a few per cent
+of it; on the real Azure Kinect frames of ``../shared/data/grap_orchard`` the time-of-flight surface of the
+reference tennis balls is more curved than the balls (a sphere fitted to every pixel of the 60 mm ball gives
+47-49 mm, of the 120 mm ball 107-109 mm), so a fit accepted there is 7-22 % small. Requiring the sphere to fill the
+masks' outlines corrects the balls but not the peppers (their outline is not a circle): tried, it put the simulated
+median error from 4 % to 17 %, so it is not used.
+
 Hue: the circular mean (Mardia & Jupp 2000, Sec. 2.2.1) of the per-point hue on the ripening scale of
 :func:`hue_deg_of_rgb` (green 120, yellow 60, red 0, purplish reds below 0): a plain mean of angles fails across
 the red wrap (359 and 1 average to 180, not 0).
