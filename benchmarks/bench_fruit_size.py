@@ -13,9 +13,10 @@ pepper shapes, not spheres).
 
 Figures, over fruits seen in >= 10 frames (``n_views``), per session: median, p90 and worst |d - d_gt| / d_gt and the
 share of fruits whose sphere fit was used (``quality`` ok). ``baseline``: the same map with every fit refused
-(``measurement.max_radius_rel_std`` tiny), i.e. the silhouette estimate alone. Growth: GT fruits mapped in session 0 and
-present in session 1 that grew by >= 10 % (``grew``), with a prediction in both and associate's id equal to the map's (a correct match):
-the share whose measured diameter grew (right sign). Per scene the worst one is given beside the pooled figures.
+(``measurement.max_radius_rel_std`` tiny), i.e. the silhouette estimate alone. Growth: GT fruits mapped in session 0
+and present in session 1 that grew by >= 10 % (``grew``), with a prediction in both and associate's id equal to
+the map's (a correct match): the share whose measured diameter grew (right sign). The worst scene is given beside
+the pooled figures.
 ``measurement_ms``: the measurement stage of map's summary.json (stage_ms x frames; wall time, noisy under load).
 
 Simulations are cached in ``benchmarks/work/fruit_size/``; writes ``benchmarks/results/fruit_size.md`` and
@@ -133,12 +134,9 @@ def measurement_cpu_ms(map_dir: Path, repeats: int = 5) -> dict:
     return {"fruits": len(f), "points": len(m.points), "frames": len(m.poses), "cpu_ms": round(1000 * best, 1)}
 
 
-def pooled(rows: list, key: str) -> dict:
-    errs = []
-    for r in rows:
-        for g, d, t, v, q in r["errors"]["map"] if key == "map" else []:
-            if v >= MIN_VIEWS:
-                errs.append(abs(d - t) / t)
+def pooled(rows: list) -> dict:
+    """Error figures over the map sessions of all scenes, fruits seen in >= MIN_VIEWS frames."""
+    errs = [abs(d - t) / t for r in rows for _, d, t, v, _ in r["errors"]["map"] if v >= MIN_VIEWS]
     if not errs:
         return {}
     e = np.array(errs)
@@ -169,16 +167,33 @@ def write_md(rows: list, args, load: str, path: Path) -> None:
                      f"{pct(b.get('median'))} | {pct(b.get('p90'))} | {pct(base.get('median'))} | "
                      f"{g['grew_10pct']} | {g['matched']} | {g['right_sign']} | "
                      f"{r['measurement_ms']:.0f} / {r['map_stage_ms_total']:.0f} |")
-    p = pooled(rows, "map")
+    p = pooled(rows)
     worst = max(rows, key=lambda r: r["map"].get("median", 0))
     right = sum(r["growth"]["right_sign"] for r in rows)
     matched = sum(r["growth"]["matched"] for r in rows)
-    lines += ["", f"Pooled over all scenes (map sessions): {p.get('fruits', 0)} fruits, median {pct(p.get('median'))} %, "
-              f"p90 {pct(p.get('p90'))} %, worst {pct(p.get('worst'))} %. Worst scene by median: "
+    lines += ["", f"Pooled over all scenes (map sessions): {p.get('fruits', 0)} fruits, "
+              f"median {pct(p.get('median'))} %, p90 {pct(p.get('p90'))} %, worst {pct(p.get('worst'))} %. "
+              "Worst scene by median: "
               f"{worst['scene']} seed {worst['seed']} ({pct(worst['map'].get('median'))} %).",
               f"Growth right sign: {right} of {matched} matched fruits that grew >= 10 % "
               f"({pct(right / matched if matched else None)} %).", ""]
     path.write_text("\n".join(lines) + "\n")
+
+
+def write_cpu(args) -> None:
+    """``--cpu``: the measurement stage's CPU time on finished maps, appended to the results md."""
+    load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    lines = ["", f"CPU time of the measurement stage (`{' '.join(sys.argv)}`, load `{load}`; best of 5, "
+             "process_time):", "", "| map | frames | fruits | map points | measurement CPU ms |",
+             "|---|---|---|---|---|"]
+    for d in args.cpu:
+        c = measurement_cpu_ms(d)
+        lines.append(f"| {d.parent.name}/{d.name} | {c['frames']} | {c['fruits']} | {c['points']} | "
+                     f"{c['cpu_ms']} |")
+    path = RESULTS / ("fruit_size" + (f"_{args.tag}" if args.tag else "") + ".md")
+    with open(path, "a") as fh:
+        fh.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
 
 
 def main() -> None:
@@ -192,16 +207,7 @@ def main() -> None:
                     help="Only time the measurement stage (CPU) on these map outputs and append to the results md.")
     args = ap.parse_args()
     if args.cpu is not None:
-        load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
-        lines = ["", f"CPU time of the measurement stage (`{' '.join(sys.argv)}`, load `{load}`; best of 5, "
-                 "process_time):", "", "| map | frames | fruits | map points | measurement CPU ms |", "|---|---|---|---|---|"]
-        for d in args.cpu:
-            c = measurement_cpu_ms(d)
-            lines.append(f"| {d.parent.name}/{d.name} | {c['frames']} | {c['fruits']} | {c['points']} | {c['cpu_ms']} |")
-        path = RESULTS / ("fruit_size" + (f"_{args.tag}" if args.tag else "") + ".md")
-        with open(path, "a") as fh:
-            fh.write("\n".join(lines) + "\n")
-        print("\n".join(lines))
+        write_cpu(args)
         return
     load0 = Path("/proc/loadavg").read_text().split()[:3]
     rows = []
