@@ -82,3 +82,22 @@ def test_ripeness_hue_and_one_way_ripening_refuses_green_successor():
     o.colors_rgb = red
     a.step(o)
     assert list(a.finish().status.values()) == ["matched"]
+
+
+def test_size_rule_refuses_a_far_pair_whose_fruit_shrank_and_keeps_near_ones():
+    """Fruits grow: a later fruit 12 cm from the reference (beyond the 7 cm intra-session gate) that measures
+    3 cm against the reference's 8 cm is another fruit; at 8 cm it keeps the id, and so does a small one within
+    the intra-session gate (a partly hidden view of the same fruit)."""
+    ref_ids, ref_c, ref_d = np.array([1]), np.array([[0.0, 0, 0]]), np.array([0.08])
+    cases = (([0.12, 0, 0], 0.03, "new"), ([0.12, 0, 0], 0.08, "matched"), ([0.04, 0, 0], 0.03, "matched"),
+             ([0.12, 0, 0], float("nan"), "matched"))
+    for centre, diameter, expect in cases:
+        a = HungarianAssociator(ref_ids, ref_c, 0.2345, 0.07, ref_diameter_m=ref_d, min_size_ratio=0.6)
+        assert a.wants_sizes
+        a.step(obs(0, [centre]))
+        (track,) = a.tracks()
+        res = a.finish({track.id: diameter})
+        assert list(res.status.values()) == [expect], (centre, diameter)
+        assert res.n_shrunk == (expect == "new")
+    off = HungarianAssociator(ref_ids, ref_c, 0.2345, 0.07, ref_diameter_m=ref_d, min_size_ratio=0.0)
+    assert not off.wants_sizes

@@ -138,7 +138,8 @@ class HungarianAssociator(_ReferenceIds):
     def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, ref_gate_m: float, gate_m: float,
                  update: str = "overwrite", merge: bool = True, adaptive: bool = False, adaptive_min_pairs: int = 10,
                  ref_hue_deg: np.ndarray | None = None, max_hue_regress_deg: float = 30.0,
-                 max_distance_ratio: float = 1.0):
+                 max_distance_ratio: float = 1.0, ref_diameter_m: np.ndarray | None = None,
+                 min_size_ratio: float = 0.0):
         super().__init__(ref_ids)
         self.ref_centroids = np.asarray(ref_centroids, np.float64).reshape(-1, 3)
         self.ref_gate_m, self.gate_m = ref_gate_m, gate_m
@@ -148,24 +149,49 @@ class HungarianAssociator(_ReferenceIds):
         self.ref_hue_deg = None if ref_hue_deg is None else np.asarray(ref_hue_deg, np.float64)
         self.max_hue_regress_deg = max_hue_regress_deg
         self.max_distance_ratio = max_distance_ratio
+        self.ref_diameter_m = None if ref_diameter_m is None else np.asarray(ref_diameter_m, np.float64)
+        self.min_size_ratio = min_size_ratio
         self.n_ambiguous = 0  # pairs left unmatched by the ratio test
+        self.n_shrunk = 0  # pairs of the plain assignment refused because the later fruit is much smaller
         self.session = Centers3DTracker(gate_m, update)
 
     def step(self, obs: FrameObservations) -> np.ndarray:
         return self.session.step(obs)
 
-    def finish(self) -> SessionResult:
-        tracks = list(self.session.book.tracks.values())
-        dist = self._distances(tracks)
+    @property
+    def wants_sizes(self) -> bool:
+        """Whether :meth:`finish` uses the measured diameter of each track (``min_size_ratio`` above 0 and a
+        reference with diameters)."""
+        return self.min_size_ratio > 0 and self.ref_diameter_m is not None and len(self.ref_diameter_m) == len(
+            self.ref_ids)
+
+    def tracks(self) -> list[Track]:
+        """The session's tracks before the final assignment (their ids label the map and masks until then)."""
+        return list(self.session.book.tracks.values())
+
+    def finish(self, track_diameters_m: dict[int, float] | None = None) -> SessionResult:
+        """The final ids; ``track_diameters_m`` (track id -> measured diameter) enables the size rule."""
+        tracks = self.tracks()
+        dist = self._distances(tracks, track_diameters_m)
         pairs = self._pairs(dist)
         anchors = {tracks[r].id: int(self.ref_ids[c]) for r, c in pairs}
         lut, fruit_tracks = self._final_ids(tracks, anchors)
-        return self._result(lut, fruit_tracks, gate_used_m=self.gate_used_m, n_ambiguous=self.n_ambiguous)
+        return self._result(lut, fruit_tracks, gate_used_m=self.gate_used_m, n_ambiguous=self.n_ambiguous,
+                            n_shrunk=self.n_shrunk)
 
-    def _distances(self, tracks: list[Track]) -> np.ndarray:
-        """(tracks, reference fruits) distances of robust centroids; inf where the colour went back."""
+    def _distances(self, tracks: list[Track], track_diameters_m: dict[int, float] | None = None) -> np.ndarray:
+        """(tracks, reference fruits) distances of robust centroids; inf where the colour went back, and where a
+        pair beyond the intra-session gate would have shrunk (:attr:`wants_sizes`)."""
         cents = np.array([t.robust_centroid() for t in tracks]).reshape(-1, 3)
         dist = pairwise_distances(cents, self.ref_centroids)
+        if track_diameters_m is not None and self.wants_sizes:
+            # fruits grow: a far pair whose later fruit is much smaller is another fruit (NaN sizes: no opinion)
+            d_cur = np.array([track_diameters_m.get(t.id, np.nan) for t in tracks], np.float64)
+            shrunk = d_cur[:, None] < self.min_size_ratio * self.ref_diameter_m[None, :]
+            refused = shrunk & (dist > self.gate_m) & (dist < self.ref_gate_m)
+            if refused.any():  # how many pairs of the assignment without the rule it refuses
+                self.n_shrunk = sum(bool(refused[r, c]) for r, c in hungarian_gated(dist, self.ref_gate_m))
+                dist = np.where(refused, np.inf, dist)
         if self.ref_hue_deg is not None and len(self.ref_hue_deg) == len(self.ref_ids):
             # ripening is one-way: refuse pairs whose colour went back towards green (NaN hue: no opinion)
             hue = np.array([t.hue_deg() for t in tracks])
@@ -284,4 +310,4 @@ def make_associator(cfg, ref) -> GreedyAssociator | HungarianAssociator | Inter2
     return HungarianAssociator(ref.fruits.ids, ref.fruits.centroids, a.ref_gate_m, t.gate_m, t.update,
                                t.merge_fragments, a.adaptive_gate, a.adaptive_min_pairs,
                                ref.fruits.hue_deg if a.ripening_order else None, a.max_hue_regress_deg,
-                               a.max_distance_ratio)
+                               a.max_distance_ratio, ref.fruits.diameter_m, a.min_size_ratio)

@@ -344,6 +344,12 @@ class AssociationConfig:
     # beside the place of a harvested red one). Lighting moves hue by a few degrees; off for colourless data.
     ripening_order: bool = True
     max_hue_regress_deg: Annotated[float, Range(0, 360)] = 30.0
+    # Fruits grow: a pair farther apart than the intra-session gate (tracking.gate_m) whose later fruit measures
+    # less than this fraction of the reference's diameter (sphere fit, else silhouette; fruits.csv diameter_m) is
+    # refused, e.g. a young fruit beside the place of a harvested one. Nearer pairs keep their id whatever their
+    # size: a partly hidden fruit's measured diameter can fall well below its true one (0.2-0.6x on simulated
+    # rows), and one fruit seen twice lies within that gate. 0 = off. Lower it for measurements you trust less.
+    min_size_ratio: Fraction = 0.6
     # Lowe's ratio test on the final pairs: a pair is kept only when its distance is below this times the distance
     # to the next candidate of either fruit; the others get new ids. 1 = off (the paper keeps every pair in the
     # gate). Lower it when a wrong id costs more than a lost one (growth curves); what 0.5 trades is in

@@ -70,14 +70,30 @@ def relabel_outputs(run: SessionRun, lut: dict, seq: Sequence, masks_out: Path) 
             write_label_png(path, apply_lut(read_label_png(path).astype(np.int64), lut))
 
 
-def finish_session(run: SessionRun, tracker: Tracker, seq: Sequence,
-                   masks_out: Path) -> tuple[SessionResult, FruitTable]:
-    """The one finishing path of ``map`` and ``associate``: the tracker's final ids, applied to the map and the
-    masks, and one row per final fruit from the tracks that carry its id."""
+def finish_session(run: SessionRun, tracker: Tracker, seq: Sequence, masks_out: Path,
+                   cfg: Config) -> tuple[SessionResult, FruitTable]:
+    """The one finishing path of ``map`` and ``associate``: the tracker's final ids (with each track's measured
+    diameter where the tracker asks for it: the size rule of the association), applied to the map and the masks,
+    and one row per final fruit from the tracks that carry its id."""
     with run.timer("finalize"):
-        res = tracker.finish()
+        if getattr(tracker, "wants_sizes", False):
+            res = tracker.finish(track_diameters(run, tracker.tracks(), seq.camera.T_base_from_cam, cfg.measurement))
+        else:
+            res = tracker.finish()
         relabel_outputs(run, res.lut, seq, masks_out)
     return res, FruitTable.from_fruits(res.fruits())
+
+
+def track_diameters(run: SessionRun, tracks: list, T_base_from_cam: np.ndarray, m) -> dict[int, float]:
+    """Track id -> diameter measured as ``fruits.csv`` measures a fruit (:func:`measure_fruits` on the track's
+    own map points, which carry its id until the final assignment relabels them)."""
+    from .fruit_size import group_by_label
+
+    table = FruitTable.from_fruits(tracks)
+    points, colors, labels = run.voxel_map.extract()
+    measured = measure_fruits(table, points, colors, group_by_label(labels, table.ids),
+                              run.poses @ T_base_from_cam, m)
+    return dict(zip(table.ids.tolist(), measured.diameter_m.tolist()))
 
 
 def _open_sequence(path: Path, cfg: Config) -> Sequence:
@@ -162,7 +178,7 @@ def run_map(seq_dir: Path, out: Path, cfg: Config, overwrite: bool = False, prog
     with atomic_output_dir(out, overwrite) as stage:
         run = run_session(seq, stage / "masks", cfg, tracker, make_pose_source(cfg, seq, np.eye(4)),
                           progress=progress)
-        res, fruits = finish_session(run, tracker, seq, stage / "masks")
+        res, fruits = finish_session(run, tracker, seq, stage / "masks", cfg)
         result, _ = write_outputs(stage, run, seq, fruits, cfg, {"tracks_joined": len(res.lut)}, Path(out))
     return result
 
@@ -312,7 +328,7 @@ def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrit
         else:
             poses, checked_by = make_pose_source(cfg, seq, np.eye(4), gate_only), reference
         run = run_session(seq, stage / "masks", cfg, assoc, poses, reference=checked_by, progress=progress)
-        res, fruits = finish_session(run, assoc, seq, stage / "masks")
+        res, fruits = finish_session(run, assoc, seq, stage / "masks", cfg)
         _check_matched_share(res, len(ref.fruits), len(fruits), cfg, seq.root, boot_info["frames"][1])
         (stage / "T_ref_from_cur.txt").write_text(
             "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in T_ref_from_cur))
@@ -322,7 +338,7 @@ def run_associate(ref_dir: Path, cur_dir: Path, out: Path, cfg: Config, overwrit
                  "missing": int(len(res.missing_ref_ids)),
                  "inter_session_gate_m": round(float(cfg.association.ref_gate_m if res.gate_used_m is None
                                                      else res.gate_used_m), 4),
-                 "ambiguous_left_new": int(res.n_ambiguous),
+                 "ambiguous_left_new": int(res.n_ambiguous), "shrunk_left_new": int(res.n_shrunk),
                  "alignment": {"method": found.method, "static_points": counts}, "registration": health,
                  "reference": str(Path(ref_dir))}
         result, products = write_outputs(stage, run, seq, fruits, cfg, extra, Path(out))

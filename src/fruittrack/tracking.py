@@ -121,6 +121,7 @@ class SessionResult:
     missing_ref_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # reference ids not seen
     gate_used_m: float | None = None  # the inter-session gate after adaptation (3D association)
     n_ambiguous: int = 0  # pairs left unmatched by the distance-ratio test (Hungarian association)
+    n_shrunk: int = 0  # pairs refused because the later fruit measures much smaller (association.min_size_ratio)
 
     @property
     def final_ids(self) -> np.ndarray:
