@@ -252,6 +252,65 @@ class WindowedSfM:
             with self._time("bundle_adjustment"):
                 self._local_ba()
 
+    def _cover(self, frames: list[int], t: int, tracks: dict) -> None:
+        """Boxes of window frame ``t`` covered by the tracked point of a fruit landmark (one-to-one, Sec. 2.5).
+
+        A box continues the previous frame's box of a fruit when they overlap (IoU >= 0.3 after moving the old box
+        with the fruit's point). A point in a box that does not continue its own fruit's box, or, for a fruit that
+        had no box in the previous frame, in a box that continues another fruit's, has left its fruit: the fruit
+        went behind an occluder (a fruit in front, a leaf) and Lucas-Kanade, which has no visibility flag (unlike
+        the seed's CoTracker), followed the occluder. Its track ends there; the fruit comes back by its box (the
+        previous-frame rule of :meth:`_associate`) or by its projection (re-identification)."""
+        f = frames[t]
+        B, _ = self.frame_boxes[f]
+        continued = self._continued_boxes(frames, t, tracks) if t > 0 else {}
+        owner = {b: lid for lid, b in continued.items()}
+        prev = {lid for lid in self.assign.get(f - 1, {}).values()} if t > 0 else set()
+        while True:
+            fruit_ids = [lid for lid in tracks if lid > 0 and tracks[lid][1][t]]
+            pts = np.array([tracks[lid][0][t] for lid in fruit_ids]).reshape(-1, 2)
+            pairs = points_in_boxes(pts, B)
+            left = [fruit_ids[i] for i, b in pairs
+                    if (fruit_ids[i] in prev and continued.get(fruit_ids[i]) != b)
+                    or (fruit_ids[i] not in prev and owner.get(b, fruit_ids[i]) != fruit_ids[i])]
+            if not left:
+                break
+            for lid in left:
+                V = tracks[lid][1].copy()
+                V[t:] = False
+                tracks[lid] = (tracks[lid][0], V)
+            self.stats["points_left_fruit"] = self.stats.get("points_left_fruit", 0) + len(left)
+        self.assign[f] = {b: fruit_ids[i] for i, b in pairs}
+
+    def _continued_boxes(self, frames: list[int], t: int, tracks: dict) -> dict[int, int]:
+        """{fruit landmark id: index of the box of window frame ``t`` that continues its box of frame t-1} (IoU >=
+        0.3 after moving the old box by the landmark's point motion, or not at all when the point is not seen in
+        both frames); one-to-one, best overlap first."""
+        from ..geometry import box_iou
+
+        f = frames[t]
+        B = self.frame_boxes[f][0]
+        B_prev = self.frame_boxes[frames[t - 1]][0]
+        prev = sorted(self.assign.get(frames[t - 1], {}).items())
+        if not prev or not len(B):
+            return {}
+        moved = []
+        for b0, lid in prev:
+            P, V = tracks.get(lid, (None, np.zeros(t + 1, bool)))
+            shift = P[t] - P[t - 1] if V[t] and V[t - 1] else np.zeros(2)
+            moved.append(B_prev[b0] + np.r_[shift, shift])
+        iou = box_iou(np.array(moved), B)
+        out, used = {}, set()
+        for k in np.lexsort((np.arange(iou.size), -iou.ravel())):
+            i, j = divmod(int(k), iou.shape[1])
+            if iou[i, j] < 0.3:
+                break
+            lid = prev[i][1]
+            if lid not in out and j not in used:
+                out[lid] = j
+                used.add(j)
+        return out
+
     def _carries_poses(self, lm: Landmark) -> bool:
         """Resection and bundle adjustment use corners and, unless ``fruits_carry_poses`` is off (it is needed
         without corners), the fruits whose point explains their observations to the pixel (not the loose ones)."""
@@ -276,10 +335,7 @@ class WindowedSfM:
             B, _ = self.frame_boxes[f]
             if f not in self.assign:
                 self.assign[f] = {}
-                fruit_ids = [lid for lid in tracks if lid > 0 and tracks[lid][1][t]]
-                pts = np.array([tracks[lid][0][t] for lid in fruit_ids]).reshape(-1, 2)
-                for i, b in points_in_boxes(pts, B):
-                    self.assign[f][b] = fruit_ids[i]
+                self._cover(frames, t, tracks)
             if len(B) == 0:
                 continue
             taken = self.assign[f]
@@ -576,9 +632,13 @@ class WindowedSfM:
                     and not (frames_b & set(a.boxes))]
             if not cand:
                 continue
-            score = self._box_distances(np.array([a.X for a in cand]), lm_b)
+            score = self._box_distances(np.array([a.X for a in cand]), lm_b)  # A's point in B's boxes
             if lm_b.X is not None:
-                score = np.maximum(score, [self._box_distances(lm_b.X[None], a)[0] for a in cand])
+                back = np.array([self._box_distances(lm_b.X[None], a)[0] for a in cand])  # B's point in A's boxes
+                # Both ways when both points are of one kind; else the strict point's projection decides (a loose
+                # point stands for a fruit seen only in part: its boxes' centres wander over the fruit).
+                loose_a = np.array([a.loose for a in cand])
+                score = np.where(loose_a == lm_b.loose, np.maximum(score, back), np.where(loose_a, back, score))
             k = int(np.argmin(score))
             if score[k] <= 0.5:
                 best = cand[k]
