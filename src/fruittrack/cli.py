@@ -290,6 +290,24 @@ def export_cmd(seq: Path, out: Path, overwrite: bool, cfg) -> None:
     click.echo(f"{len(s)} frames -> {out}")
 
 
+def one_blas_thread():
+    """One BLAS thread for track-video unless the user chose (OPENBLAS_NUM_THREADS, OMP_NUM_THREADS or
+    MKL_NUM_THREADS set): its bundle adjustment does many small vector operations, and OpenBLAS's threads spend more
+    time waking and synchronising than computing (benchmarks/results/track_video.md). The environment variable
+    cannot do it here, as numpy is loaded before the command runs; threadpoolctl limits the loaded libraries, so
+    scipy's own OpenBLAS is loaded first."""
+    import contextlib
+    import os
+
+    if any(v in os.environ for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")):
+        return contextlib.nullcontext()
+    import scipy.optimize  # noqa: F401  (loads scipy's BLAS, so that the limit covers it)
+    import scipy.sparse.linalg  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 @cli.command("track-video")
 @click.argument("seq", type=click.Path(path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Output folder.")
@@ -339,8 +357,9 @@ def track_video_cmd(seq: Path, out: Path, det_path, model, boxes, method, params
                 m.scale_value_m = float(val)
             except ValueError:
                 raise ConfigError(f"--scale-from {scale_from!r}: expected a number of metres after '='") from None
-    result = run_track_video(seq, out, cfg, overwrite=overwrite, progress=progress("track-video", _quiet()),
-                             det_path=det_path, params=params)
+    with one_blas_thread():
+        result = run_track_video(seq, out, cfg, overwrite=overwrite, progress=progress("track-video", _quiet()),
+                                 det_path=det_path, params=params)
     click.echo(result.summary_line())
 
 
