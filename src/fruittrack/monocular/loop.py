@@ -544,14 +544,13 @@ class WindowedSfM:
             return
         frames = sorted({f for lm in lms for f in lm.obs if f in self.poses})
         slot = {f: k for k, f in enumerate(frames)}
-        cam, pt, px, sigma = [], [], [], []
+        cam, pt, px = [], [], []
         for j, lm in enumerate(lms):
             for f, x in lm.obs.items():
                 if f in slot:
                     cam.append(slot[f])
                     pt.append(j)
                     px.append(x)
-                    sigma.append(self._sigma_px(lm, f))
         fixed = [slot[f] for f in frames if f not in free_frames]
         anchor = None
         if not fixed:
@@ -564,15 +563,14 @@ class WindowedSfM:
                 fixed = [slot[a]]
         res = sfm.bundle_adjust(self.K, np.array([self.poses[f] for f in frames]), np.array([lm.X for lm in lms]),
                                 np.array(cam), np.array(pt), np.array(px), np.array(fixed), self.p.ba_loss,
-                                self.p.ba_loss_scale_px, max_eval, anchor, np.array(sigma))
+                                self.p.ba_loss_scale_px, max_eval, anchor)
         for k, f in enumerate(frames):
             self.poses[f] = res.poses[k]
         for j, lm in enumerate(lms):
             lm.X = res.points[j]
-        # Observations the solution cannot explain (beyond 3 robust scales of their noise: a point that slid along
-        # an edge, a box cut by the image border) leave the problem; a landmark left with fewer than 2 loses its 3D
-        # point.
-        err = np.linalg.norm(res.residuals_px, axis=1) / np.array(sigma)
+        # Observations the solution cannot explain (beyond 3 robust scales: a point that slid along an edge, a box
+        # cut by the image border) leave the problem; a landmark left with fewer than 2 loses its 3D point.
+        err = np.linalg.norm(res.residuals_px, axis=1)
         bad = err > 3.0 * self.p.ba_loss_scale_px
         cam_a, pt_a = np.array(cam), np.array(pt)
         for k in np.flatnonzero(bad):

@@ -174,10 +174,8 @@ class BAResult:
 
 def bundle_adjust(K: np.ndarray, poses: np.ndarray, points: np.ndarray, cam_idx: np.ndarray, pt_idx: np.ndarray,
                   pixels: np.ndarray, fixed_cams: np.ndarray, loss: str, loss_scale_px: float, max_evaluations: int,
-                  scale_anchor: Optional[tuple[int, int, float]] = None,
-                  sigma_px: Optional[np.ndarray] = None) -> BAResult:
-    """Minimise sum rho(|project(pose_c, X_p) - pixel|^2 / sigma_m^2) over the poses not in ``fixed_cams`` and
-    every point (``sigma_px (M,)``: the noise of each observation, 1 px when None; the loss scale is in sigmas).
+                  scale_anchor: Optional[tuple[int, int, float]] = None) -> BAResult:
+    """Minimise sum rho(|project(pose_c, X_p) - pixel|^2) over the poses not in ``fixed_cams`` and every point.
 
     ``cam_idx``, ``pt_idx``, ``pixels (M,2)``: one row per observation. Pose updates are local rotation vectors
     (left-multiplied) and translations. ``scale_anchor (c0, c1, d)`` keeps the distance between camera centres c0
@@ -197,7 +195,6 @@ def bundle_adjust(K: np.ndarray, poses: np.ndarray, points: np.ndarray, cam_idx:
     R0 = poses[:, :3, :3]
     t0 = poses[:, :3, 3]
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    w = np.ones(M) if sigma_px is None else 1.0 / np.asarray(sigma_px, np.float64)  # whitening per observation
 
     def unpack(x):
         cam = x[:nc].reshape(-1, 6)
@@ -215,7 +212,7 @@ def bundle_adjust(K: np.ndarray, poses: np.ndarray, points: np.ndarray, cam_idx:
         r = np.empty((M, 2))
         r[:, 0] = fx * Xc[:, 0] / z + cx - pixels[:, 0]
         r[:, 1] = fy * Xc[:, 1] / z + cy - pixels[:, 1]
-        r = (r * w[:, None]).ravel()
+        r = r.ravel()
         if scale_anchor is not None:
             c0, c1, d = scale_anchor
             cen0, cen1 = -R[c0].T @ t[c0], -R[c1].T @ t[c1]
@@ -247,7 +244,6 @@ def bundle_adjust(K: np.ndarray, poses: np.ndarray, points: np.ndarray, cam_idx:
         skew = np.zeros((M, 3, 3))
         skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -RX[:, 2], RX[:, 1], -RX[:, 0]
         skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = RX[:, 2], -RX[:, 1], RX[:, 0]
-        dp *= w[:, None, None]
         d_rot = -dp @ skew  # (M,2,3)
         d_pt = dp @ R[cam_idx]  # (M,2,3)
         first = not structure
@@ -294,7 +290,6 @@ def bundle_adjust(K: np.ndarray, poses: np.ndarray, points: np.ndarray, cam_idx:
     R, t, X = unpack(res.x)
     out = np.tile(np.eye(4), (C, 1, 1))
     out[:, :3, :3], out[:, :3, 3] = R, t
-    r1 = res.fun[: 2 * M].reshape(-1, 2) / w[:, None]  # back to pixels
-    r0 = r0.reshape(-1, 2) / w[:, None]
+    r1 = res.fun[: 2 * M]
     return BAResult(out, X, float(np.sqrt(np.mean(r0**2))) if M else 0.0,
-                    float(np.sqrt(np.mean(r1**2))) if M else 0.0, int(res.nfev), r1)
+                    float(np.sqrt(np.mean(r1**2))) if M else 0.0, int(res.nfev), r1.reshape(-1, 2))
