@@ -503,29 +503,47 @@ class WindowedSfM:
                 if (z > 0).all() and err.max() < thr and angle >= self.p.min_triangulation_angle_deg:
                     lm.X = X  # explained to the pixel: one of the SfM's landmarks
                     continue
-            if not lm.fruit or (recent is not None and len(fs) == lm.tried):
-                continue
+            if recent is not None and len(fs) == lm.tried:
+                continue  # failed before with these observations: retried when it gains one
             lm.tried = len(fs)
-            lim = thr * np.array([self._sigma_px(lm, f) for f in fs])
-            use = np.ones(len(fs), bool)
-            # DLT on the observations, then again on those it explains (a fruit's box centre that an occluder moved
-            # leaves the set); accepted when every remaining one is explained, in front of the cameras, and the
-            # rays span the minimum angle.
-            for _ in range(5):
-                Ts = [self.poses[f] for f, u in zip(fs, use) if u]
-                X = sfm.triangulate(self.K, Ts, np.array([lm.obs[f] for f, u in zip(fs, use) if u]))
-                if not np.isfinite(X).all():
-                    break
-                err, z = self._reprojection(X, fs, lm)
-                good = (err < lim) & (z > 0)
-                if good.sum() < 2 or np.array_equal(good, use):
-                    break
-                use = good
-            if not np.isfinite(X).all() or good.sum() < 2 or (good & ~use).any() or (use & ~good).any():
+            if lm.fruit:
+                # A fruit's box centre that an occluder moved leaves the set: a loose point (re-identification and
+                # joining only) when the rest is explained within the box-sized noise.
+                fit = self._consistent_point(lm, fs, thr * np.array([self._sigma_px(lm, f) for f in fs]))
+                if fit is not None:
+                    lm.X, lm.loose = fit[0], True
                 continue
-            if sfm.ray_angle_deg(Ts, X) < self.p.min_triangulation_angle_deg:
-                continue
-            lm.X, lm.loose = X, True
+            # A corner tracked across an occluding edge (a T-junction: leaf over background) slides once the edge
+            # passes: the observations before it still give its point, those after leave the landmark.
+            fit = self._consistent_point(lm, fs, np.full(len(fs), thr))
+            if fit is not None and 2 * fit[1].sum() > len(fs):
+                lm.X = fit[0]
+                for f in np.array(fs)[~fit[1]]:
+                    lm.obs.pop(int(f))
+                    self.frame_obs[int(f)].discard(lm.id)
+                self.stats["corner_observations_dropped"] = (self.stats.get("corner_observations_dropped", 0)
+                                                             + int((~fit[1]).sum()))
+
+    def _consistent_point(self, lm: Landmark, fs: list, lim: np.ndarray) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """DLT on the observations in the posed frames ``fs``, then again on those it explains (error below ``lim``
+        px, in front of the camera), until the set stops changing; (X, explained (len(fs),) bool) when at least two
+        remain and their rays span the minimum triangulation angle, else None."""
+        use = np.ones(len(fs), bool)
+        for _ in range(5):
+            Ts = [self.poses[f] for f, u in zip(fs, use) if u]
+            X = sfm.triangulate(self.K, Ts, np.array([lm.obs[f] for f, u in zip(fs, use) if u]))
+            if not np.isfinite(X).all():
+                return None
+            err, z = self._reprojection(X, fs, lm)
+            good = (err < lim) & (z > 0)
+            if good.sum() < 2 or np.array_equal(good, use):
+                break
+            use = good
+        if good.sum() < 2 or not np.array_equal(good, use):
+            return None
+        if sfm.ray_angle_deg(Ts, X) < self.p.min_triangulation_angle_deg:
+            return None
+        return X, good
 
     def _reprojection(self, X: np.ndarray, fs: list, lm: Landmark) -> tuple[np.ndarray, np.ndarray]:
         """Reprojection errors (px) and depths of one point in the posed frames ``fs``."""
