@@ -314,7 +314,8 @@ class WindowedSfM:
     def _carries_poses(self, lm: Landmark) -> bool:
         """Resection and bundle adjustment use corners and, unless ``fruits_carry_poses`` is off (it is needed
         without corners), the fruits whose point explains their observations to the pixel (not the loose ones)."""
-        return not lm.fruit or (not lm.loose and (self.p.fruits_carry_poses or self.p.generic_points == 0))
+        return not lm.fruit or (not lm.loose and len(lm.boxes) >= self.p.min_frames_per_fruit
+                                and (self.p.fruits_carry_poses or self.p.generic_points == 0))
 
     def _sigma_px(self, lm: Landmark, f: int) -> float:
         """Noise of one observation: ~1 px for a tracked corner; for a fruit, a fraction of its box (the box centre
