@@ -270,3 +270,157 @@ def test_fragments_of_one_fruit_are_joined_and_a_neighbour_one_box_away_is_not()
     st._merge_fragments()
     assert set(a.boxes) == set(range(0, 5)) | set(range(7, 12)) and not b.boxes
     assert set(c.boxes) == set(range(8, 12)) and st.stats["fragments_joined"] == 1
+
+
+class _QueryEcho:
+    """A point tracker that sees every queried point, unmoved, in every window frame (for association tests)."""
+
+    T = 2
+
+    def track(self, q):
+        P = np.repeat(np.asarray(q, float)[None, :, 1:], self.T, axis=0)
+        return P, np.ones(P.shape[:2], bool)
+
+
+def _two_frame_state(boxes_0, boxes_1, assign_0):
+    from fruittrack.config import Config
+    from fruittrack.monocular.loop import WindowedSfM
+    from fruittrack.monocular.pipeline import loop_params
+
+    st = WindowedSfM(K, 640, 480, _QueryEcho(), loop_params(Config()))
+    for f, B in enumerate((boxes_0, boxes_1)):
+        B = np.array(B, float).reshape(-1, 4)
+        st.frame_boxes[f] = (B, np.ones(len(B)))
+    st.assign[0] = dict(assign_0)
+    for lid in sorted(set(assign_0.values())):
+        st.landmarks[lid] = __import__("fruittrack.monocular.loop", fromlist=["Landmark"]).Landmark(lid, True)
+    st.next_fruit_id = max(assign_0.values()) + 1
+    return st
+
+
+@pytest.mark.parametrize("behind_had_a_box", [True, False])
+def test_a_point_that_slides_onto_the_fruit_in_front_leaves_it_and_the_box_stays_with_its_fruit(behind_had_a_box):
+    """Seed 0's duplicate (GT fruit 16, and fruit 45 in the same row): fruit 1, cut by the top image border, has a
+    box but its point is lost (Lucas-Kanade fails at the border); fruit 2, of the row behind, is seen through a gap
+    inside fruit 1's box, then hidden by it. Its point stays on fruit 1's surface. Before, that point covered fruit
+    1's box, which went to fruit 2 for the rest of the row (one fruit, two ids). Now the point has left its fruit
+    (the box does not continue fruit 2's box, or, when fruit 2 had no box, it continues fruit 1's) and the box
+    continues fruit 1."""
+    big_0, big_1, small_0 = [140, 0, 234, 27], [124, 0, 218, 26], [148, 10, 164, 21]
+    boxes_0 = [big_0, small_0] if behind_had_a_box else [big_0]
+    st = _two_frame_state(boxes_0, [big_1], {0: 1, 1: 2} if behind_had_a_box else {0: 1})
+    if not behind_had_a_box:
+        st.landmarks[2] = __import__("fruittrack.monocular.loop", fromlist=["Landmark"]).Landmark(2, True)
+    tracks = {1: (np.full((2, 2), np.nan), np.zeros(2, bool)),
+              2: (np.array([[152.1, 15.4], [142.5, 15.2]]), np.ones(2, bool))}
+    st._associate([0, 1], tracks)
+    assert st.assign[1] == {0: 1}
+    assert not tracks[2][1][1] and st.stats["points_left_fruit"] == 1
+    assert tracks[1][1][1]  # fruit 1's point queried again at its box centre
+
+
+def test_a_point_that_follows_its_fruit_keeps_covering_its_box():
+    """The rule does not cut a fruit's own track: its box moved with its point (and grew by 14 px at the image
+    border), the point stays and covers it."""
+    st = _two_frame_state([[600, 100, 626, 160]], [[586, 100, 640, 160]], {0: 1})
+    tracks = {1: (np.array([[613.0, 130.0], [599.0, 130.0]]), np.ones(2, bool))}
+    st._associate([0, 1], tracks)
+    assert st.assign[1] == {0: 1} and tracks[1][1][1] and "points_left_fruit" not in st.stats
+
+
+def test_a_strict_point_joins_a_fragment_whose_loose_point_is_off():
+    """Seed 0's other duplicate (GT fruit 43): a fruit seen in part before and after an occlusion. The first
+    fragment's point is strict (its tracked point, explained to the pixel); the second's is loose and off by more
+    than its boxes (their centres wander over the fruit). The strict point's projection decides: joined. Before,
+    both projections had to fall within half a box diagonal."""
+    from fruittrack.config import Config
+    from fruittrack.monocular.loop import WindowedSfM
+    from fruittrack.monocular.pipeline import loop_params
+
+    poses, _ = _scene(n_cams=12)
+    st = WindowedSfM(K, 640, 480, None, loop_params(Config()))
+    st.poses = {f: T for f, T in enumerate(poses)}
+    half = 600 * 0.04 / 2.0 / 2
+    fruit = np.array([0.6, 0.1, 2.0])
+
+    def fragment(X_point, frames, loose):
+        lm = st._new_landmark(True)
+        lm.X, lm.loose = np.asarray(X_point, float), loose
+        for f in frames:
+            uv = sfm.project_points(K, poses[f], fruit[None])[0][0]
+            lm.boxes[f], lm.scores[f] = np.r_[uv - half, uv + half], 1.0
+        return lm
+
+    a = fragment(fruit, range(0, 5), loose=False)
+    b = fragment(fruit + [0.06, 0.0, -0.1], range(7, 12), loose=True)  # projects ~1.5 box diagonals off
+    assert st._box_distances(b.X[None], a)[0] > 0.5 >= st._box_distances(a.X[None], b)[0]
+    st._merge_fragments()
+    assert set(a.boxes) == set(range(0, 5)) | set(range(7, 12)) and not b.boxes
+    # Two loose points must both agree (both ways), as before.
+    a2 = fragment(fruit + [0.3, 0, 0], range(0, 5), loose=True)
+    b2 = fragment(fruit + [0.36, 0.0, -0.1], range(7, 12), loose=True)
+    st._merge_fragments()
+    assert a2.boxes and b2.boxes
+
+
+def test_a_corner_that_slides_after_an_edge_is_triangulated_from_its_observations_before_the_edge():
+    """A corner at a T-junction (leaf edge over the background) slides once the edge passes it: the pixel-strict
+    test rejects the whole track; the consistent part gives its point and the rest leaves the landmark."""
+    from fruittrack.config import Config
+    from fruittrack.monocular.loop import WindowedSfM
+    from fruittrack.monocular.pipeline import loop_params
+
+    poses, _ = _scene(n_cams=10)
+    st = WindowedSfM(K, 640, 480, None, loop_params(Config()))
+    st.poses = {f: T for f, T in enumerate(poses)}
+    X_true = np.array([0.5, -0.1, 2.2])
+    rng = np.random.default_rng(0)
+    lm = st._new_landmark(False)
+    for f, T in enumerate(poses):
+        uv = sfm.project_points(K, T, X_true[None])[0][0] + rng.normal(0, 0.3, 2)
+        st._add_obs(lm, f, uv + ([0.0, 0.0] if f < 6 else [8.0 * (f - 5), 0.0]))  # slides 8 px per frame
+    st._triangulate()
+    assert lm.X is not None and np.linalg.norm(lm.X - X_true) < 0.01 * np.linalg.norm(X_true)
+    assert sorted(lm.obs) == list(range(6)) and st.stats["corner_observations_dropped"] == 4
+    # A track explained in fewer than half its frames gets no point.
+    lm2 = st._new_landmark(False)
+    for f, T in enumerate(poses):
+        uv = sfm.project_points(K, T, X_true[None])[0][0]
+        st._add_obs(lm2, f, uv + ([0.0, 0.0] if f < 4 else [8.0 * (f - 3), 0.0]))
+    st._triangulate()
+    assert lm2.X is None
+
+
+def test_only_confirmed_fruits_carry_the_poses():
+    from fruittrack.config import Config
+    from fruittrack.monocular.loop import WindowedSfM
+    from fruittrack.monocular.pipeline import loop_params
+
+    cfg = Config()
+    st = WindowedSfM(K, 640, 480, None, loop_params(cfg))
+    lm = st._new_landmark(True)
+    lm.boxes = {f: np.zeros(4) for f in range(cfg.monocular.min_frames_per_fruit - 1)}
+    assert not st._carries_poses(lm)
+    lm.boxes[99] = np.zeros(4)
+    assert st._carries_poses(lm)
+    lm.loose = True
+    assert not st._carries_poses(lm) and st._carries_poses(st._new_landmark(False))
+
+
+def test_track_video_cli_limits_blas_to_one_thread_unless_the_user_chose(monkeypatch):
+    pytest.importorskip("threadpoolctl")
+    from threadpoolctl import threadpool_info
+
+    from fruittrack.cli import one_blas_thread
+
+    for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        monkeypatch.delenv(v, raising=False)
+    before = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    with one_blas_thread():
+        inside = [i for i in threadpool_info() if i["user_api"] == "blas"]
+        assert len(inside) >= 2 and all(i["num_threads"] == 1 for i in inside)  # numpy's and scipy's OpenBLAS
+    after = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    assert all(after[k] == n for k, n in before.items())
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
+    with one_blas_thread():
+        assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"} == after
