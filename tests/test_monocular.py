@@ -365,28 +365,33 @@ def test_a_strict_point_joins_a_fragment_whose_loose_point_is_off():
 
 def test_a_corner_that_slides_after_an_edge_is_triangulated_from_its_observations_before_the_edge():
     """A corner at a T-junction (leaf edge over the background) slides once the edge passes it: the pixel-strict
-    test rejects the whole track; the consistent part gives its point and the rest leaves the landmark."""
+    test rejects the whole track; the point of the best pair of observations finds the consistent part, which
+    gives the point, and the rest leaves the landmark. (A DLT on all ten first, as before for loose fruit points,
+    found no point at 6-8 px per frame and a point 4 % too far at 4 px per frame.)"""
     from fruittrack.config import Config
     from fruittrack.monocular.loop import WindowedSfM
     from fruittrack.monocular.pipeline import loop_params
 
     poses, _ = _scene(n_cams=10)
-    st = WindowedSfM(K, 640, 480, None, loop_params(Config()))
-    st.poses = {f: T for f, T in enumerate(poses)}
     X_true = np.array([0.5, -0.1, 2.2])
-    rng = np.random.default_rng(0)
-    lm = st._new_landmark(False)
-    for f, T in enumerate(poses):
-        uv = sfm.project_points(K, T, X_true[None])[0][0] + rng.normal(0, 0.3, 2)
-        st._add_obs(lm, f, uv + ([0.0, 0.0] if f < 6 else [8.0 * (f - 5), 0.0]))  # slides 8 px per frame
-    st._triangulate()
-    assert lm.X is not None and np.linalg.norm(lm.X - X_true) < 0.01 * np.linalg.norm(X_true)
-    assert sorted(lm.obs) == list(range(6)) and st.stats["corner_observations_dropped"] == 4
-    # A track explained in fewer than half its frames gets no point.
+    for slide_px in (4.0, 8.0):
+        st = WindowedSfM(K, 640, 480, None, loop_params(Config()))
+        st.poses = {f: T for f, T in enumerate(poses)}
+        rng = np.random.default_rng(0)
+        lm = st._new_landmark(False)
+        for f, T in enumerate(poses):
+            uv = sfm.project_points(K, T, X_true[None])[0][0] + rng.normal(0, 0.3, 2)
+            st._add_obs(lm, f, uv + ([0.0, 0.0] if f < 6 else [slide_px * (f - 5), 0.0]))
+        st._triangulate()
+        assert lm.X is not None and np.linalg.norm(lm.X - X_true) < 0.005 * np.linalg.norm(X_true)
+        assert sorted(lm.obs) == list(range(6)) and st.stats["corner_observations_dropped"] == 4
+        assert all(-1 not in st.frame_obs[f] for f in range(6, 10))
+    # A track explained in fewer than half its frames (it wanders by ~10 px after the 4th) gets no point. (A
+    # steady slide would not do: it is the track of a point at another depth.)
     lm2 = st._new_landmark(False)
     for f, T in enumerate(poses):
         uv = sfm.project_points(K, T, X_true[None])[0][0]
-        st._add_obs(lm2, f, uv + ([0.0, 0.0] if f < 4 else [8.0 * (f - 3), 0.0]))
+        st._add_obs(lm2, f, uv + (np.zeros(2) if f < 4 else rng.normal(0, 10.0, 2)))
     st._triangulate()
     assert lm2.X is None
 
