@@ -278,6 +278,7 @@ monocular:
   ba_loss_scale_px: 2.0
   ba_max_evaluations: 15
   ba_final_max_evaluations: 20
+  box_continuity_min_iou: 0.3
   reidentify: true
   merge_fragments: true
   fruit_sigma_box_fraction: 0.1

@@ -704,6 +704,12 @@ class MonocularConfig:
     ba_max_evaluations: int = 15
     # The final pass starts from locally adjusted windows and only spreads their corrections: a fixed budget.
     ba_final_max_evaluations: int = 20
+    # Boxes of one fruit in consecutive frames overlap at least this much (IoU; the old box first moved with the
+    # fruit's tracked point): a box the fruit's point lands in that does not continue its box means the point left
+    # the fruit for an occluder; a lost point's fruit continues in the box overlapping its old one. A fruit emerging
+    # from behind an edge grows by its image motion per frame (~14 px on the simulated rows): IoU >= 0.3 once the
+    # visible part is 6 px wide. Not tuned.
+    box_continuity_min_iou: Annotated[float, Range(0, 1, lo_open=True)] = 0.3
     # Give a box to a triangulated landmark whose projection falls inside it (keeps ids through occlusions).
     reidentify: bool = True
     # Join fruit landmarks of one fruit after the video (never in boxes of the same frame, each one's point projects,
@@ -714,8 +720,9 @@ class MonocularConfig:
     # A fruit no point explains to triangulation_max_error_px pixels gets a loose point within that many sigmas
     # (for re-identification and joining, never for the poses).
     fruit_sigma_box_fraction: float = 0.1
-    # Fruit landmarks (those a point explains to the pixel) enter resection and bundle adjustment beside the corners
-    # (the method's SfM has only fruits; without corners they always do). Measured: docs/defaults.md.
+    # Fruit landmarks (confirmed in min_frames_per_fruit boxes, and a point explains them to the pixel) enter
+    # resection and bundle adjustment beside the corners (the method's SfM has only fruits; without corners they
+    # always do). Measured: docs/defaults.md.
     fruits_carry_poses: bool = True
     # Scale of the reconstruction: none (arbitrary units: the initialisation baseline is 1), camera_height_m (the
     # camera's height above the dominant plane of generic points below it), distance_m (the camera's path length

@@ -14,11 +14,6 @@ import numpy as np
 
 from . import sfm
 
-# Boxes of one fruit in consecutive frames overlap at least this much (IoU). A box moving by its own width per
-# frame would not, but then the fruit's point moves the old box first (_continued_boxes); a fruit emerging from
-# behind an edge grows by its motion per frame (~14 px on the simulated rows), still IoU >= 0.3 once it is 6 px wide.
-CONTINUITY_MIN_IOU = 0.3
-
 
 def box_centers(boxes: np.ndarray) -> np.ndarray:
     return np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], axis=1)
@@ -51,12 +46,12 @@ def points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> list[tuple[int, in
     return pairs
 
 
-def iou_pairs(iou: np.ndarray) -> list[tuple[int, int]]:
-    """One-to-one pairs (row, col) of an IoU matrix with IoU >= CONTINUITY_MIN_IOU, largest first (ties by row,
-    then column)."""
+def iou_pairs(iou: np.ndarray, min_iou: float) -> list[tuple[int, int]]:
+    """One-to-one pairs (row, col) of an IoU matrix with IoU >= ``min_iou``, largest first (ties by row, then
+    column)."""
     from ..tracking import greedy_one_to_one
 
-    return greedy_one_to_one(-iou, -CONTINUITY_MIN_IOU)
+    return greedy_one_to_one(-iou, -min_iou)
 
 
 class BoxAssociation:
@@ -83,7 +78,8 @@ class BoxAssociation:
 
     def _continue_lost(self, f: int, uncovered: list[int], taken: dict[int, int]) -> list[int]:
         """The point tracker lost a fruit that was in a box in the previous frame (a fruit at the image border, a
-        blurred or changed patch): the uncovered box overlapping its previous box most (IoU >= 0.3) continues it.
+        blurred or changed patch): the uncovered box overlapping its previous box most (IoU >=
+        ``box_continuity_min_iou``) continues it.
         Fills ``taken``; returns the ids whose point is to be queried again."""
         from ..geometry import box_iou
 
@@ -94,7 +90,8 @@ class BoxAssociation:
             return []
         B = self.frame_boxes[f][0]
         requery = []
-        for i, j in iou_pairs(box_iou(prev_b[[b0 for b0, _ in lost]], B[uncovered])):
+        iou = box_iou(prev_b[[b0 for b0, _ in lost]], B[uncovered])
+        for i, j in iou_pairs(iou, self.p.box_continuity_min_iou):
             taken[uncovered[j]] = lost[i][1]
             requery.append(lost[i][1])
         return requery
@@ -164,9 +161,10 @@ class BoxAssociation:
     def _cover(self, frames: list[int], t: int, tracks: dict) -> None:
         """Boxes of window frame ``t`` covered by the tracked point of a fruit landmark (one-to-one, Sec. 2.5).
 
-        A box continues the previous frame's box of a fruit when they overlap (IoU >= 0.3 after moving the old box
-        with the fruit's point). A point in a box that does not continue its own fruit's box, or, for a fruit that
-        had no box in the previous frame, in a box that continues another fruit's, has left its fruit: the fruit
+        A box continues the previous frame's box of a fruit when they overlap (IoU >= ``box_continuity_min_iou``
+        after moving the old box with the fruit's point). A point in a box that does not continue its own fruit's
+        box, or, for a fruit that had no box in the previous frame, in a box that continues another fruit's, has
+        left its fruit: the fruit
         went behind an occluder (a fruit in front, a leaf) and Lucas-Kanade, which has no visibility flag (unlike
         the seed's CoTracker), followed the occluder. Its track ends there; the fruit comes back by its box (the
         previous-frame rule of :meth:`_associate`) or by its projection (re-identification)."""
@@ -193,8 +191,8 @@ class BoxAssociation:
 
     def _continued_boxes(self, frames: list[int], t: int, tracks: dict) -> dict[int, int]:
         """{fruit landmark id: index of the box of window frame ``t`` that continues its box of frame t-1} (IoU >=
-        0.3 after moving the old box by the landmark's point motion, or not at all when the point is not seen in
-        both frames); one-to-one, best overlap first."""
+        ``box_continuity_min_iou`` after moving the old box by the landmark's point motion, or not at all when the
+        point is not seen in both frames); one-to-one, best overlap first."""
         from ..geometry import box_iou
 
         f = frames[t]
@@ -209,6 +207,6 @@ class BoxAssociation:
             shift = P[t] - P[t - 1] if V[t] and V[t - 1] else np.zeros(2)
             moved.append(B_prev[b0] + np.r_[shift, shift])
         out = {}
-        for i, j in iou_pairs(box_iou(np.array(moved), B)):
+        for i, j in iou_pairs(box_iou(np.array(moved), B), self.p.box_continuity_min_iou):
             out[prev[i][1]] = j
         return out

@@ -91,6 +91,7 @@ class LoopParams:
     merge_fragments: bool
     fruit_sigma_box_fraction: float
     fruits_carry_poses: bool
+    box_continuity_min_iou: float
     seed: int = 0
 
 

@@ -170,9 +170,9 @@ class Reconstruction:
         return X, good
 
     def _best_pair_support(self, lm: Landmark, fs: list, lim: np.ndarray) -> Optional[np.ndarray]:
-        """Observations explained by the best two-view point among pairs of up to 6 frames spread over the track
+        """Observations explained by the best two-view point among the pairs of the first, middle and last frames
         (most explained first, then the smaller total error; first pair on ties): (len(fs),) bool, or None."""
-        idx = np.unique(np.linspace(0, len(fs) - 1, min(len(fs), 6)).round().astype(int))
+        idx = np.unique([0, (len(fs) - 1) // 2, len(fs) - 1])  # three DLTs: the cost stays that of the old refit
         best, best_key = None, None
         for a in range(len(idx)):
             for b in range(a + 1, len(idx)):
