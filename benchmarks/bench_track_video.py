@@ -89,8 +89,9 @@ def acceptance(seeds: list, tum_too: bool = True) -> list:
 
 def markdown(rows: list, speed_row: dict | None, mach: dict | None = None) -> str:
     mach = mach or machine()
+    seeds = " ".join(str(s) for s in sorted({r["seed"] for r in rows if r.get("seed") is not None}))
     lines = ["# track-video (colour only): acceptance experiment", "",
-             "Command: `nice -n 10 .venv/bin/python benchmarks/bench_track_video.py --acceptance --seeds 0 1` "
+             f"Command: `nice -n 10 .venv/bin/python benchmarks/bench_track_video.py --acceptance --seeds {seeds}` "
              f"(commit {mach.get('commit', '?')}, {mach.get('date', '?')}), then `--report` for this file.", "",
              f"Machine: {mach['cpu']}, {mach['cores']} cores (shared with other jobs; load average "
              f"{os.getloadavg()[0]:.1f} when written). Simulated rows: 2 m, 150 frames, 640x480, seeds as listed. "
