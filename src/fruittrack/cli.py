@@ -74,6 +74,7 @@ def _setup_logging(verbose: int, quiet: int) -> None:
     level = logging.WARNING - 10 * verbose + 10 * quiet
     handler = _StderrHandler()
     handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    handler.setLevel(max(logging.DEBUG, min(level, logging.CRITICAL)))  # a season step's log file may want more
     root = logging.getLogger("fruittrack")
     root.handlers[:] = [handler]
     root.setLevel(max(logging.DEBUG, min(level, logging.CRITICAL)))
@@ -255,6 +256,60 @@ def associate_cmd(ref: Path, cur: Path, out: Path, segmenter, model, global_regi
         import_open3d()  # Open3D's own console output (ANSI colours) limited to errors before alignment uses it
     result = run_associate(ref, cur, out, cfg, overwrite=overwrite, progress=progress("associate", _quiet()))
     click.echo(result.summary_line())
+
+
+@cli.command("season")
+@click.argument("manifest", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Season folder; a second run resumes it (steps whose inputs are unchanged are skipped).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Dask worker processes of the local cluster (default: one per CPU, at most one per row; 1 runs "
+                   "in this process).")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="Run on the existing Dask cluster at ADDRESS (e.g. tcp://host:8786) instead of a local one.")
+@config_options
+def season_cmd(manifest: Path, out: Path, workers, scheduler, cfg) -> None:
+    """Map the first session of every row of MANIFEST (YAML or CSV: row, date, path[, session]) and associate its
+    later sessions along the chain; write the season table, growth curves and report.html into OUT."""
+    from .season import SeasonError, read_manifest, run_season
+
+    m = read_manifest(manifest)
+    config_path = click.get_current_context().meta.get("config_path")
+    from .safety import check_output_location
+
+    check_output_location(out, [("the --config file", config_path)])
+    result = run_season(m, out, cfg, workers=workers, scheduler=scheduler,
+                        progress=_season_progress(m, _quiet()))
+    click.echo(result.summary_line())
+    if result.failed_rows:
+        raise SeasonError(result.failure_line())
+
+
+def _season_progress(manifest, quiet: bool):
+    """One bar over every step of the manifest: rows finished and frames/s of the steps that ran."""
+    import time
+
+    from tqdm import tqdm
+
+    started, frames, rows_left = time.perf_counter(), [0], {r: len(s) for r, s in manifest.rows.items()}
+    bar = tqdm(total=manifest.n_steps, desc="season", unit="step", disable=quiet, leave=False, file=sys.stderr)
+    _BARS.append(bar)
+
+    def update(record, done: int, total: int) -> None:
+        frames[0] += record.frames if record.status == "ran" else 0
+        rows_left[record.row] -= 1
+        rows_done = sum(v == 0 for v in rows_left.values())
+        fps = frames[0] / max(time.perf_counter() - started, 1e-9)
+        bar.set_postfix_str(f"rows {rows_done}/{len(rows_left)}, {fps:.1f} frames/s", refresh=False)
+        bar.update(done - bar.n)
+        if record.status in ("failed",):
+            log.warning("row %s, %s (%s) failed: %s", record.row, record.session, record.step, record.error)
+        if done >= total:
+            bar.close()
+            if bar in _BARS:
+                _BARS.remove(bar)
+
+    return update
 
 
 @cli.command("check")
