@@ -29,13 +29,13 @@ class _Axes:
         (x0, x1), (y0, y1) = x_range, y_range
         self.x0, self.xs = x0, (box[2] - box[0]) / max(x1 - x0, 1e-9)
         self.y0, self.ys = y0, (box[3] - box[1]) / max(y1 - y0, 1e-9)
-        for v in np.linspace(y0, y1, 6):
+        step = _nice_step((y1 - y0) / 5)
+        for v in np.arange(np.ceil(y0 / step) * step, y1 + 1e-9, step):
             y = self.py(v)
             cv2.line(img, (box[0], y), (box[2], y), GRID, 1)
-            self.text(f"{v:.0f}" if y1 - y0 >= 5 else f"{v:.1f}", (box[0] - 8, y + 4), right=True)
+            self.text(f"{v:.0f}" if step >= 1 else f"{v:.1f}", (box[0] - 8, y + 4), right=True)
         cv2.rectangle(img, box[:2], box[2:], INK, 1)
-        self.text(title, (box[0], box[1] - 12), scale=0.55)
-        self.text(y_label, (box[0] - 70, box[1] - 12))
+        self.text(f"{title} ({y_label})", (box[0], box[1] - 12), scale=0.55)
 
     def px(self, x: float) -> int:
         return int(round(self.box[0] + (x - self.x0) * self.xs))
@@ -66,6 +66,12 @@ class _Axes:
         p = (self.px(x), self.py(y))
         for d in ((-5, -5, 5, 5), (-5, 5, 5, -5)):
             self.cv2.line(self.img, (p[0] + d[0], p[1] + d[1]), (p[0] + d[2], p[1] + d[3]), color, 2)
+
+
+def _nice_step(raw: float) -> float:
+    """The tick spacing of 1, 2 or 5 times a power of ten nearest above ``raw``."""
+    e = 10.0 ** np.floor(np.log10(max(raw, 1e-9)))
+    return float(next(m * e for m in (1, 2, 5, 10) if m * e >= raw))
 
 
 def _range(values, pad: float = 0.08) -> tuple[float, float]:
@@ -134,7 +140,8 @@ def summary_picture(rows: dict, dates_of: dict) -> np.ndarray:
     colors = instance_colors(np.arange(1, len(rows) + 1)) if rows else []
     for box, (title, unit, k) in zip(boxes, panels):
         values = [v for med_count in stats.values() for v in med_count[k]]
-        ax = _Axes(img, box, _range(day.values(), 0.04), _range(values + ([0.0] if k else [])), title, unit)
+        y_range = _range(values + ([0.0] if k else []))
+        ax = _Axes(img, box, _range(day.values(), 0.04), (max(y_range[0], 0.0), y_range[1]), title, unit)
         ax.x_ticks(list(day.values()), [d[5:] for d in all_dates])
         for (row, s), rgb in zip(stats.items(), colors):
             color = tuple(int(c) for c in rgb[::-1])
