@@ -144,6 +144,7 @@ GROUPS = {
 # The measured order (CPU seconds, longest first). sim_pair is rendered inside test_simulation (second unit) and
 # next needed by the sixth, so no worker waits for it.
 UNITS = [
+    "tests/test_season.py",  # 90 (2 rows x 4 sessions simulated and run 3 times, with Dask workers)
     "associate_redrawn",  # 85
     "tests/test_simulation.py",  # 70
     "associate_easy_pair",  # 65
