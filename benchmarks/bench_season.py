@@ -80,7 +80,8 @@ def main() -> None:
                              "row_length_m": a.row_length_m, "steps": steps, "tables_identical": identical,
                              "runs": runs})
     print(f"{a.rows} rows x {a.sessions} sessions x {a.frames} frames ({steps} steps); tables identical: "
-          f"{identical}\n\n| run | wall s | CPU s (all processes) | load before/after | summary |\n|---|---|---|---|---|")
+          f"{identical}\n\n| run | wall s | CPU s (all processes) | load before/after | summary |\n"
+          "|---|---|---|---|---|")
     for name, r in runs.items():
         print(f"| {name} | {r['wall_s']} | {r['cpu_s']} | {r['load_before']:.1f} / {r['load_after']:.1f} | "
               f"{r['line']} |")

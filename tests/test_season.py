@@ -225,3 +225,44 @@ def test_report_opens_in_headless_chromium_with_every_row_and_picture(runs):
                                       + [f"rows/{row}/s{k}/association.png" for k in (1, 2, 3)])
     assert "growth_summary.png" in [s for s, _ in images]
     assert all(w > 0 for _, w in images), [s for s, w in images if w == 0]
+
+
+def test_table_statuses_and_size_columns_from_step_outputs(tmp_path):
+    """The table from hand-written step outputs: first visit present; matched present with its displacement, new,
+    missing, then harvested on every later visit; the size columns a fruits.csv has (volume_m3, hue_deg) are
+    copied, those it lacks left blank, the hue taken from map.npz when fruits.csv has none."""
+    import numpy as np
+
+    from fruittrack.season.table import Visit, row_lines, table_csv
+
+    head = "id,x,y,z,n_observations,first_frame,last_frame,diameter_m"
+
+    def step(name, fruits, assoc=None, sizes=True):
+        d = tmp_path / name
+        d.mkdir()
+        extra = ",volume_m3,hue_deg" if sizes else ""
+        (d / "fruits.csv").write_text(head + extra + "\n" + "".join(
+            f"{i},0,0,0,5,0,9,{dia}" + (f",{dia ** 3 * 0.5236:.6g},{hue}" if sizes else "") + "\n"
+            for i, dia, hue in fruits))
+        np.savez(d / "map.npz", fruit_ids=np.array([i for i, _, _ in fruits]),
+                 fruit_hue_deg=np.array([h + 1.0 for _, _, h in fruits]))
+        if assoc is not None:
+            (d / "associations.csv").write_text("id,status,ref_x,ref_y,ref_z,cur_x,cur_y,cur_z,displacement_m\n"
+                                                + "".join(f"{i},{s},,,,,,,{m}\n" for i, s, m in assoc))
+        return Visit("r", name, f"2026-05-0{len(list(tmp_path.iterdir()))}", d)
+
+    v0 = step("a", [(1, 0.05, 80.0), (2, 0.06, 70.0)])
+    v1 = step("b", [(1, 0.055, 40.0), (3, 0.03, 90.0)], [(1, "matched", "0.020000"), (3, "new", ""),
+                                                         (2, "missing", "")], sizes=False)
+    v2 = step("c", [(1, 0.06, 10.0), (3, 0.035, 85.0)], [(1, "matched", "0.010000"), (3, "matched", "0.005")])
+    text = table_csv(row_lines([v0, v1, v2]), ["r"])
+    assert text.splitlines() == [
+        "row,fruit_id,date,session,status,diameter_m,volume_m3,hue_deg,displacement_m",
+        "r,1,2026-05-01,a,present,0.05,6.545e-05,80.0,",
+        "r,1,2026-05-02,b,present,0.055,,41.00,0.020000",
+        "r,1,2026-05-03,c,present,0.06,0.000113098,10.0,0.010000",
+        "r,2,2026-05-01,a,present,0.06,0.000113098,70.0,",
+        "r,2,2026-05-02,b,missing,,,,",
+        "r,2,2026-05-03,c,harvested,,,,",
+        "r,3,2026-05-02,b,new,0.03,,91.00,",
+        "r,3,2026-05-03,c,present,0.035,2.24494e-05,85.0,0.005"]

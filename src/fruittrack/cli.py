@@ -271,13 +271,11 @@ def associate_cmd(ref: Path, cur: Path, out: Path, segmenter, model, global_regi
 def season_cmd(manifest: Path, out: Path, workers, scheduler, cfg) -> None:
     """Map the first session of every row of MANIFEST (YAML or CSV: row, date, path[, session]) and associate its
     later sessions along the chain; write the season table, growth curves and report.html into OUT."""
+    from .safety import check_output_location
     from .season import SeasonError, read_manifest, run_season
 
     m = read_manifest(manifest)
-    config_path = click.get_current_context().meta.get("config_path")
-    from .safety import check_output_location
-
-    check_output_location(out, [("the --config file", config_path)])
+    check_output_location(out, [("the --config file", click.get_current_context().meta.get("config_path"))])
     result = run_season(m, out, cfg, workers=workers, scheduler=scheduler,
                         progress=_season_progress(m, _quiet()))
     click.echo(result.summary_line())
@@ -302,7 +300,7 @@ def _season_progress(manifest, quiet: bool):
         fps = frames[0] / max(time.perf_counter() - started, 1e-9)
         bar.set_postfix_str(f"rows {rows_done}/{len(rows_left)}, {fps:.1f} frames/s", refresh=False)
         bar.update(done - bar.n)
-        if record.status in ("failed",):
+        if record.status == "failed":
             log.warning("row %s, %s (%s) failed: %s", record.row, record.session, record.step, record.error)
         if done >= total:
             bar.close()

@@ -186,7 +186,8 @@ def _fruit_table(lines: list[dict], dates: list[str]) -> str:
         d = _num(ln.get("diameter_m"))
         text = f"{1000 * d:.1f}" if np.isfinite(d) else ln["status"]
         mark = " (new)" if ln["status"] == "new" else ""
-        cells.setdefault(int(ln["fruit_id"]), {})[ln["date"]] = f'<span class="{_e(ln["status"])}">{_e(text + mark)}</span>'
+        span = f'<span class="{_e(ln["status"])}">{_e(text + mark)}</span>'
+        cells.setdefault(int(ln["fruit_id"]), {})[ln["date"]] = span
     body = [[str(fid)] + [cells[fid].get(d, "") for d in dates] for fid in sorted(cells)]
     return _table(["fruit"] + [f"{d} mm" for d in dates], body)
 

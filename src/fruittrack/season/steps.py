@@ -103,7 +103,7 @@ def run_step(spec: StepSpec, cfg, previous: Optional[StepRecord] = None) -> Step
         why = "no reference" if previous is None else f"{previous.session} ({previous.step}) {previous.status}"
         return StepRecord(**base, status="blocked", error=f"not run: {why}")
     spec.log_path.parent.mkdir(parents=True, exist_ok=True)
-    with _step_log(spec.log_path) as step_log:
+    with StepLog(spec.log_path) as step_log:
         t0 = time.perf_counter()
         try:
             return _run_or_skip(spec, cfg, previous, base, step_log, t0)
@@ -139,7 +139,7 @@ def _run_or_skip(spec: StepSpec, cfg, previous, base: dict, step_log, t0: float)
                       seconds=time.perf_counter() - t0, digest=stamp["digest"])
 
 
-class _step_log:
+class StepLog:
     """The package's log records of one step, at INFO and above, into its own file (in whichever process runs the
     step); the terminal's handler keeps the level the CLI gave it."""
 
