@@ -7,6 +7,7 @@ real headless browser."""
 from __future__ import annotations
 
 import csv
+import html
 import json
 import os
 import shutil
@@ -160,6 +161,9 @@ def test_broken_session_fails_its_row_alone(runs, tmp_path, capsys):
     assert {r["date"] for r in table if r["row"] == "bad"} == {DATES[0]}
     assert ([r for r in table if r["row"] != "bad"]
             == list(csv.DictReader(open(runs["a"] / "season.csv"))))
+    page = (out / "report.html").read_text()  # the report shows the row and why it stopped
+    assert 'id="row-bad"' in page
+    assert html.escape(f"s1 (associate) failed: {st[('bad', 's1')]['error']}") in page
 
 
 @pytest.mark.parametrize("text, fmt, why", [
