@@ -270,3 +270,13 @@ def test_table_statuses_and_size_columns_from_step_outputs(tmp_path):
         "r,2,2026-05-03,c,harvested,,,,",
         "r,3,2026-05-02,b,new,0.03,,91.00,",
         "r,3,2026-05-03,c,present,0.035,2.24494e-05,85.0,0.005"]
+
+
+def test_manifest_takes_several_visits_a_day(tmp_path):
+    from fruittrack.season import read_manifest
+
+    (tmp_path / "m.yaml").write_text("- {row: o, date: 2021-09-27 12:35:00, path: b}\n"
+                                     "- {row: o, date: '2021-09-27T12:18', path: a}\n")
+    m = read_manifest(tmp_path / "m.yaml")
+    assert [(s.date, s.session, s.path.name) for s in m.rows["o"]] == [
+        ("2021-09-27T12:18", "2021-09-27T1218", "a"), ("2021-09-27T12:35", "2021-09-27T1235", "b")]

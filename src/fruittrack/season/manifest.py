@@ -1,7 +1,8 @@
 """The season manifest: which recording of which row was driven on which date.
 
 A YAML file (a list of entries, or a mapping with the list under ``sessions:``) or a CSV file with a header line;
-each entry has ``row``, ``date`` (ISO ``YYYY-MM-DD``), ``path`` (the recording, relative to the manifest's folder
+each entry has ``row``, ``date`` (ISO ``YYYY-MM-DD``, or ``YYYY-MM-DDTHH:MM`` for several visits a day),
+``path`` (the recording, relative to the manifest's folder
 unless absolute) and optionally ``session`` (a name; default: the date). Within a row the sessions are ordered by
 date: the first is mapped, each later one associated to the one before it.
 """
@@ -17,8 +18,8 @@ from ..errors import InputError
 
 COLUMNS = ("row", "date", "path")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # row and session names become folder names
-_EXPECTED = ("a season manifest (YAML list or CSV) with columns row, date (YYYY-MM-DD), path and optionally "
-             "session")
+_EXPECTED = ("a season manifest (YAML list or CSV) with columns row, date (YYYY-MM-DD[THH:MM]), path and "
+             "optionally session")
 
 
 @dataclass(frozen=True)
@@ -85,19 +86,30 @@ def _entry(path: Path, k: int, e: dict) -> SessionEntry:
     unknown = sorted(set(e) - {*COLUMNS, "session"})
     if unknown:
         raise InputError(path, f"{where}: unknown key(s) {', '.join(map(str, unknown))}; expected {_EXPECTED}")
-    date = e["date"]
-    if not isinstance(date, _dt.date):  # YAML reads an unquoted ISO date as a date already
-        try:
-            date = _dt.date.fromisoformat(str(date).strip())
-        except ValueError:
-            raise InputError(path, f"{where}: date {e['date']!r} is not YYYY-MM-DD") from None
-    row, session = str(e["row"]).strip(), str(e.get("session") or date.isoformat()).strip()
+    date = _iso_date(path, where, e["date"])
+    row, session = str(e["row"]).strip(), str(e.get("session") or date.replace(":", "")).strip()
     for what, name in (("row", row), ("session", session)):
         if not _NAME.match(name):
             raise InputError(path, f"{where}: {what} {name!r} must be letters, digits, '.', '_' or '-' (it names "
                                    "a folder)")
     p = Path(str(e["path"]).strip()).expanduser()
-    return SessionEntry(row, session, date.isoformat(), (p if p.is_absolute() else path.parent / p).absolute())
+    return SessionEntry(row, session, date, (p if p.is_absolute() else path.parent / p).absolute())
+
+
+def _iso_date(path: Path, where: str, value) -> str:
+    """``YYYY-MM-DD``, or ``YYYY-MM-DDTHH:MM[:SS]`` for more than one visit a day: one spelling, so that the
+    strings sort in time (YAML gives an unquoted ISO date or time as a date or datetime already)."""
+    if not isinstance(value, _dt.date):
+        text = str(value).strip()
+        try:
+            value = _dt.datetime.fromisoformat(text) if len(text) > 10 else _dt.date.fromisoformat(text)
+        except ValueError:
+            raise InputError(path, f"{where}: date {text!r} is not YYYY-MM-DD or YYYY-MM-DDTHH:MM[:SS]") from None
+    if not isinstance(value, _dt.datetime):
+        return value.isoformat()
+    if value.tzinfo is not None:
+        raise InputError(path, f"{where}: date {value.isoformat()!r}: give local times without a time zone")
+    return value.isoformat(timespec="seconds" if value.second else "minutes")
 
 
 def _build(path: Path, entries: list) -> Manifest:

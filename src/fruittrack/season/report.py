@@ -15,8 +15,13 @@ INK, GRID = (40, 40, 40), (225, 225, 225)
 
 
 def _days(dates: list[str]) -> np.ndarray:
-    d0 = _dt.date.fromisoformat(min(dates))
-    return np.array([(_dt.date.fromisoformat(d) - d0).days for d in dates], float)
+    """Days since the first of ``dates`` (ISO dates or date-times, manifest.py), fractional for times."""
+    t = [_dt.datetime.fromisoformat(d) for d in dates]
+    return np.array([(x - min(t)).total_seconds() / 86400.0 for x in t])
+
+
+def _tick(date: str) -> str:
+    return date[5:10] + (" " + date[11:16] if len(date) > 10 else "")
 
 
 class _Axes:
@@ -103,7 +108,7 @@ def growth_picture(lines: list[dict], dates: list[str], title: str) -> np.ndarra
     mm = [1000 * _num(ln.get("diameter_m")) for ln in lines]
     ax = _Axes(img, (MARGIN[0], MARGIN[2], W - MARGIN[1], H - MARGIN[3]), _range(day.values(), 0.04), _range(mm),
                title, "diameter mm")
-    ax.x_ticks(list(day.values()), [d[5:] for d in dates])
+    ax.x_ticks(list(day.values()), [_tick(d) for d in dates])
     ids = sorted(by_fruit)
     for fid, rgb in zip(ids, instance_colors(np.array(ids, np.int64)) if ids else []):
         color = tuple(int(c) for c in rgb[::-1])  # OpenCV draws BGR
@@ -142,7 +147,7 @@ def summary_picture(rows: dict, dates_of: dict) -> np.ndarray:
         values = [v for med_count in stats.values() for v in med_count[k]]
         y_range = _range(values + ([0.0] if k else []))
         ax = _Axes(img, box, _range(day.values(), 0.04), (max(y_range[0], 0.0), y_range[1]), title, unit)
-        ax.x_ticks(list(day.values()), [d[5:] for d in all_dates])
+        ax.x_ticks(list(day.values()), [_tick(d) for d in all_dates])
         for (row, s), rgb in zip(stats.items(), colors):
             color = tuple(int(c) for c in rgb[::-1])
             ok = [(day[d], v) for d, v in zip(dates_of[row], s[k]) if np.isfinite(v)]
