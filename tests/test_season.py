@@ -157,6 +157,7 @@ def test_broken_session_fails_its_row_alone(runs, tmp_path, capsys):
     assert st[("bad", "s1")]["status"] == "failed" and str(broken) in st[("bad", "s1")]["error"]
     assert all(s["status"] == "skipped" for (row, _), s in st.items() if row != "bad")
     assert "Traceback" in (out / "logs" / "bad" / "s1.log").read_text()
+    assert "not run: s1 (associate) failed" in (out / "logs" / "bad" / "s2.log").read_text()
     table = list(csv.DictReader(open(out / "season.csv")))
     assert {r["date"] for r in table if r["row"] == "bad"} == {DATES[0]}
     assert ([r for r in table if r["row"] != "bad"]

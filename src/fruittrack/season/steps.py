@@ -88,6 +88,12 @@ def step_stamp(spec: StepSpec, config_yaml: str, reference_digest: Optional[str]
     return stamp
 
 
+def products(spec: StepSpec) -> tuple:
+    """The files of a step's output that the season reads: a stamped folder without one of them runs again."""
+    return ("summary.json", "fruits.csv", "map.npz", "map.png") + (
+        ("associations.csv", "association.png") if spec.index else ())
+
+
 def read_stamp(folder: Path) -> Optional[dict]:
     try:
         return json.loads((Path(folder) / STAMP).read_text())
@@ -99,10 +105,12 @@ def run_step(spec: StepSpec, cfg, previous: Optional[StepRecord] = None) -> Step
     """Run (or skip) one step; never raises for the step's own failure: the record says what went wrong and the
     step's log file (``spec.log_path``) holds the traceback, so that the other rows go on."""
     base = dict(row=spec.row, session=spec.session, date=spec.date, step=spec.kind, out=spec.out)
+    spec.log_path.parent.mkdir(parents=True, exist_ok=True)
     if spec.index > 0 and (previous is None or not previous.ok):
         why = "no reference" if previous is None else f"{previous.session} ({previous.step}) {previous.status}"
-        return StepRecord(**base, status="blocked", error=f"not run: {why}")
-    spec.log_path.parent.mkdir(parents=True, exist_ok=True)
+        record = StepRecord(**base, status="blocked", error=f"not run: {why}")
+        spec.log_path.write_text(f"{spec.kind} {spec.session} of row {spec.row}: {record.error}\n")
+        return record
     with StepLog(spec.log_path) as step_log:
         t0 = time.perf_counter()
         try:
@@ -121,7 +129,7 @@ def _run_or_skip(spec: StepSpec, cfg, previous, base: dict, step_log, t0: float)
 
     stamp = step_stamp(spec, dump_yaml(cfg), None if previous is None else previous.digest)
     old = read_stamp(spec.out)
-    if old == stamp and (spec.out / "summary.json").is_file():
+    if old == stamp and all((spec.out / name).is_file() for name in products(spec)):
         summary = json.loads((spec.out / "summary.json").read_text())
         step_log.info("skipped: %s holds the stamp of these inputs (%s)", spec.out, stamp["digest"][:12])
         return StepRecord(**base, status="skipped", frames=int(summary.get("frames", 0)),
