@@ -36,6 +36,7 @@ class _Axes:
         self.y0, self.ys = y0, (box[3] - box[1]) / max(y1 - y0, 1e-9)
         step = _nice_step((y1 - y0) / 5)
         for v in np.arange(np.ceil(y0 / step) * step, y1 + 1e-9, step):
+            v = 0.0 if abs(v) < 1e-6 * step else v  # no "-0" label
             y = self.py(v)
             cv2.line(img, (box[0], y), (box[2], y), GRID, 1)
             self.text(f"{v:.0f}" if step >= 1 else f"{v:.1f}", (box[0] - 8, y + 4), right=True)
@@ -163,7 +164,7 @@ def summary_picture(rows: dict, dates_of: dict) -> np.ndarray:
 
 CSS = ("body{font-family:sans-serif;margin:2em;max-width:1200px}table{border-collapse:collapse;margin:.5em 0}"
        "td,th{border:1px solid #ccc;padding:2px 6px;font-size:12px;text-align:right}th{background:#eee}"
-       "img{max-width:100%;border:1px solid #ddd}figure{display:inline-block;margin:.3em;vertical-align:top}"
+       "img{max-width:100%;border:1px solid #ddd}img.thumb{width:360px}figure{display:inline-block;margin:.3em;vertical-align:top}"
        ".failed,.blocked{background:#fdd}.new{background:#dfd}.missing,.harvested{background:#eee;color:#888}"
        "section.row{border-top:2px solid #888;margin-top:2em}")
 
@@ -180,8 +181,12 @@ def _table(header: list, body: list[list], classes: list | None = None) -> str:
     return "\n".join(out) + "</table>"
 
 
-def _figure(src: str, caption: str) -> str:
-    return f'<figure><img src="{_e(src)}" alt="{_e(caption)}"><figcaption>{_e(caption)}</figcaption></figure>'
+def _figure(src: str, caption: str, thumb: bool = False) -> str:
+    """A picture with its caption; ``thumb``: shown small, a click opens it at full size."""
+    img = f'<img src="{_e(src)}" alt="{_e(caption)}"' + (' class="thumb"' if thumb else "") + ">"
+    if thumb:
+        img = f'<a href="{_e(src)}">{img}</a>'
+    return f"<figure>{img}<figcaption>{_e(caption)}</figcaption></figure>"
 
 
 def _fruit_table(lines: list[dict], dates: list[str]) -> str:
@@ -195,6 +200,11 @@ def _fruit_table(lines: list[dict], dates: list[str]) -> str:
         cells.setdefault(int(ln["fruit_id"]), {})[ln["date"]] = span
     body = [[str(fid)] + [cells[fid].get(d, "") for d in dates] for fid in sorted(cells)]
     return _table(["fruit"] + [f"{d} mm" for d in dates], body)
+
+
+def _visit(r) -> str:
+    """A step's row and date, and its session name where it is not the date."""
+    return f"{r.row} {r.date}" + ("" if r.session == r.date.replace(":", "") else f" ({r.session})")
 
 
 def report_html(title: str, records: list, rows: dict, dates_of: dict, rel) -> str:
@@ -217,7 +227,7 @@ def report_html(title: str, records: list, rows: dict, dates_of: dict, rel) -> s
         for r in recs:
             if r.ok:
                 pic = "map.png" if r.step == "map" else "association.png"
-                figs.append(_figure(rel(r.out / pic), f"{row} {r.date} ({r.session}): {r.step}"))
+                figs.append(_figure(rel(r.out / pic), _visit(r) + f": {r.step}", thumb=True))
         failed = [r for r in recs if not r.ok]
         note = "".join(f'<p class="failed">{_e(r.date)} {_e(r.session)} ({_e(r.step)}) {_e(r.status)}: '
                        f"{_e(r.error)}</p>" for r in failed)
