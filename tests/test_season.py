@@ -281,3 +281,18 @@ def test_manifest_takes_several_visits_a_day(tmp_path):
     m = read_manifest(tmp_path / "m.yaml")
     assert [(s.date, s.session, s.path.name) for s in m.rows["o"]] == [
         ("2021-09-27T12:18", "2021-09-27T1218", "a"), ("2021-09-27T12:35", "2021-09-27T1235", "b")]
+
+
+def test_a_task_lost_with_its_worker_is_a_failed_step(tmp_path):
+    """A Dask task that raises outside the step (its worker killed, out of memory) becomes that step's failure."""
+    from fruittrack.season import _collect
+    from fruittrack.season.steps import StepSpec
+
+    class Lost:
+        def result(self):
+            raise RuntimeError("KilledWorker: Attempted to run task on 3 different workers\nmore")
+
+    spec = StepSpec("r", "s1", "2026-05-08", tmp_path, 1, tmp_path / "out", tmp_path / "s1.log")
+    rec = _collect(Lost(), spec)
+    assert (rec.row, rec.session, rec.step, rec.status, rec.ok) == ("r", "s1", "associate", "failed", False)
+    assert rec.error == "Dask: RuntimeError: KilledWorker: Attempted to run task on 3 different workers"

@@ -164,20 +164,31 @@ def _run_dask(specs: dict, cfg, workers: int, scheduler: Optional[str], progress
                                                        dashboard_address=None, silence_logs=logging.ERROR))
             client = stack.enter_context(Client(cluster))
             where = f"{workers} Dask workers"
-        futures = []
+        futures = {}
         for chain in specs.values():
             previous = None
             for spec in chain:
                 previous = client.submit(run_step, spec, cfg, previous, pure=False,
                                          key=f"fruittrack-season-{spec.row}-{spec.session}-{os.getpid()}-"
                                              f"{time.monotonic_ns()}")
-                futures.append(previous)
+                futures[previous] = spec
         records = []
         for future in as_completed(futures):
-            records.append(future.result())
+            records.append(_collect(future, futures[future]))
             if progress is not None:
                 progress(records[-1], len(records), len(futures))
     return records, where
+
+
+def _collect(future, spec: StepSpec) -> StepRecord:
+    """A finished task's record; a task that died with its worker (killed, out of memory) or whose reference
+    task did is recorded as failed, so that the other rows' records are kept."""
+    try:
+        return future.result()
+    except Exception as e:  # noqa: BLE001 - becomes the step's failure in steps.csv and the closing summary
+        message = (str(e).splitlines() or [""])[0] or type(e).__name__
+        return StepRecord(spec.row, spec.session, spec.date, spec.kind, "failed", out=spec.out,
+                          error=f"Dask: {type(e).__name__}: {message}")
 
 
 def _write_products(out: Path, manifest: Manifest, records: list) -> None:
