@@ -26,7 +26,7 @@ from typing import Callable, Optional
 
 from ..errors import FruittrackError
 from .manifest import Manifest, read_manifest
-from .steps import StepRecord, StepSpec, run_step
+from .steps import StepRecord, StepSpec, error_line, run_step
 
 log = logging.getLogger(__name__)
 
@@ -186,9 +186,8 @@ def _collect(future, spec: StepSpec) -> StepRecord:
     try:
         return future.result()
     except Exception as e:  # noqa: BLE001 - becomes the step's failure in steps.csv and the closing summary
-        message = (str(e).splitlines() or [""])[0] or type(e).__name__
         return StepRecord(spec.row, spec.session, spec.date, spec.kind, "failed", out=spec.out,
-                          error=f"Dask: {type(e).__name__}: {message}")
+                          error=f"Dask: {error_line(e)}")
 
 
 def _write_products(out: Path, manifest: Manifest, records: list) -> None:

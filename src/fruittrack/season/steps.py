@@ -101,6 +101,11 @@ def read_stamp(folder: Path) -> Optional[dict]:
         return None
 
 
+def error_line(e: BaseException) -> str:
+    """``Type: first line of the message``: what the steps table and the closing summary say of a failure."""
+    return f"{type(e).__name__}: {(str(e).splitlines() or [''])[0] or type(e).__name__}"
+
+
 def run_step(spec: StepSpec, cfg, previous: Optional[StepRecord] = None) -> StepRecord:
     """Run (or skip) one step; never raises for the step's own failure: the record says what went wrong and the
     step's log file (``spec.log_path``) holds the traceback, so that the other rows go on."""
@@ -114,12 +119,10 @@ def run_step(spec: StepSpec, cfg, previous: Optional[StepRecord] = None) -> Step
     with StepLog(spec.log_path) as step_log:
         t0 = time.perf_counter()
         try:
-            return _run_or_skip(spec, cfg, previous, base, step_log, t0)
+            return _run_or_skip(spec, cfg, previous, base, step_log.logger, t0)
         except Exception as e:  # noqa: BLE001 - recorded in the steps table and the log, reported by the CLI
-            step_log.error("%s %s of row %s failed:\n%s", spec.kind, spec.session, spec.row, traceback.format_exc())
-            message = (str(e).splitlines() or [""])[0] or type(e).__name__
-            return StepRecord(**base, status="failed", seconds=time.perf_counter() - t0,
-                              error=f"{type(e).__name__}: {message}")
+            step_log.file_only(f"{spec.kind} {spec.session} of row {spec.row} failed:\n{traceback.format_exc()}")
+            return StepRecord(**base, status="failed", seconds=time.perf_counter() - t0, error=error_line(e))
 
 
 def _run_or_skip(spec: StepSpec, cfg, previous, base: dict, step_log, t0: float) -> StepRecord:
@@ -154,17 +157,22 @@ class StepLog:
     def __init__(self, path: Path):
         self.path = path
 
-    def __enter__(self) -> logging.Logger:
-        self.logger = logging.getLogger("fruittrack")
+    def __enter__(self) -> "StepLog":
+        self.logger = log
+        self.package = logging.getLogger("fruittrack")
         self.handler = logging.FileHandler(self.path, mode="w", encoding="utf-8")
         self.handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         self.handler.setLevel(logging.INFO)
-        self.level = self.logger.level
-        self.logger.addHandler(self.handler)
-        self.logger.setLevel(min(self.logger.getEffectiveLevel(), logging.INFO))  # the CLI's handler keeps its own
-        return log
+        self.level = self.package.level
+        self.package.addHandler(self.handler)
+        self.package.setLevel(min(self.package.getEffectiveLevel(), logging.INFO))  # the CLI's handler keeps its own
+        return self
+
+    def file_only(self, message: str) -> None:
+        """An error record for the step's log file alone (a traceback: the terminal gets the steps table's line)."""
+        self.handler.handle(self.logger.makeRecord(self.logger.name, logging.ERROR, __file__, 0, message, (), None))
 
     def __exit__(self, *exc) -> None:
-        self.logger.removeHandler(self.handler)
+        self.package.removeHandler(self.handler)
         self.handler.close()
-        self.logger.setLevel(self.level)
+        self.package.setLevel(self.level)
