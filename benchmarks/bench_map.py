@@ -12,6 +12,11 @@ with). Each runs twice:
   "Without segmentation" is points + odometry + tracking + mapping of this run, the part the authors' C++ core
   covers (no image I/O, no segmentation, no PNG writing).
 
+The decode floor, in the same run: the time to only read every frame's colour, depth and mask PNGs on a pool of
+one thread per core, measured before and after each ``map`` run (the best of the two); the wall clock of ``map``
+(the whole ``run_map`` call, outputs included, and its frame loop alone) is reported as a ratio to it.
+``--profile``: cProfile of the one-thread run, the calls that take the most time (own time and cumulated).
+
 With --onnx the ONNX model's stage is included (any YOLO-seg export: its time does not depend on what it detects).
 The load average is recorded beside the figures: on a shared machine they are upper bounds.
 """
@@ -19,9 +24,14 @@ The load average is recorded beside the figures: on a shared machine they are up
 from __future__ import annotations
 
 import argparse
+import cProfile
+import io
 import os
+import pstats
 import shutil
 import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from common import peak_rss_mb, record, simulated_session
@@ -33,15 +43,44 @@ SETTINGS = {
 CPU_STAGES = ("points", "odometry", "tracking", "mapping")
 
 
-def _run(seq, sets: list[str]):
+def _run(seq, sets: list[str], profile: cProfile.Profile | None = None):
+    """``run_map`` with ``sets``; returns its result and the wall seconds of the whole call."""
     from fruittrack.config import load_config
     from fruittrack.pipeline import run_map
 
     out = Path(tempfile.mkdtemp()) / "map"
     try:
-        return run_map(seq, out, load_config(None, sets))
+        t0 = time.perf_counter()
+        if profile is not None:
+            profile.enable()
+        res = run_map(seq, out, load_config(None, sets))
+        if profile is not None:
+            profile.disable()
+        return res, time.perf_counter() - t0
     finally:
         shutil.rmtree(out.parent)
+
+
+def decode_floor_s(seq_dir: Path) -> float:
+    """Seconds to read every frame's colour, depth and mask PNGs, one reader thread per core."""
+    from fruittrack.io import Sequence
+    from fruittrack.session import read_workers
+
+    seq = Sequence(seq_dir)
+    jobs = [(f, i) for i in range(len(seq)) for f in (seq.read_rgb, seq.read_depth, seq.read_mask)]
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(read_workers(0)) as pool:
+        for _ in pool.map(lambda job: job[0](job[1]), jobs):
+            pass
+    return time.perf_counter() - t0
+
+
+def profile_text(prof: cProfile.Profile, top: int = 25) -> str:
+    buf = io.StringIO()
+    st = pstats.Stats(prof, stream=buf)
+    st.sort_stats("tottime").print_stats(top)
+    st.sort_stats("cumulative").print_stats(top)
+    return buf.getvalue()
 
 
 def main() -> None:
@@ -50,6 +89,7 @@ def main() -> None:
     ap.add_argument("--stride", type=int, nargs="+", default=[8, 4, 2])
     ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     ap.add_argument("--onnx", type=Path, default=None)
+    ap.add_argument("--profile", action="store_true", help="cProfile the one-thread run (printed)")
     args = ap.parse_args()
 
     seq = simulated_session(f"bench_map_{args.frames}", args.frames)[0]
@@ -61,21 +101,34 @@ def main() -> None:
                 sets = [f"dataset.image_stride={stride}", f"segmentation.method={method}", *SETTINGS[settings]]
                 if method == "onnx":
                     sets.append(f"segmentation.onnx.model_path={args.onnx}")
-                res = _run(seq, sets)
-                serial = _run(seq, sets + ["dataset.prefetch_frames=0"])
+                floor0 = decode_floor_s(seq)
+                res, wall = _run(seq, sets)
+                floor = min(floor0, decode_floor_s(seq))
+                prof = cProfile.Profile() if args.profile else None
+                serial, _ = _run(seq, sets + ["dataset.prefetch_frames=0"], prof)
                 total = 1000.0 * res.seconds / max(res.frames, 1)
                 excl = sum(serial.stage_ms.get(k, 0.0) for k in CPU_STAGES)
+                excl_cpu = sum(serial.stage_cpu_ms.get(k, 0.0) for k in CPU_STAGES)
                 row = {"segmenter": method, "settings": settings, "stride": stride, "frames": res.frames,
                        "fruits": res.fruits, "ms_per_frame": round(total, 2), "fps": round(1000 / total, 1),
                        "ms_per_frame_excluding_segmentation": round(excl, 2),
                        "fps_excluding_segmentation": round(1000 / excl, 1),
+                       "cpu_ms_per_frame_excluding_segmentation": round(excl_cpu, 2),
+                       "stage_cpu_ms_without_prefetch": serial.stage_cpu_ms,
+                       "wall_s": round(wall, 3), "loop_s": round(res.seconds, 3), "decode_floor_s": round(floor, 3),
+                       "wall_over_floor": round(wall / floor, 3), "loop_over_floor": round(res.seconds / floor, 3),
                        "stage_ms": res.stage_ms, "stage_ms_without_prefetch": serial.stage_ms,
                        "peak_rss_mb": round(peak_rss_mb(), 1), "load_average_1min": round(os.getloadavg()[0], 2)}
                 rows.append(row)
-                stages = " ".join(f"{k}={serial.stage_ms.get(k, 0.0):.2f}" for k in CPU_STAGES)
+                stages = " ".join(f"{k}={serial.stage_ms.get(k, 0.0):.2f}/{serial.stage_cpu_ms.get(k, 0.0):.2f}"
+                                  for k in CPU_STAGES)
                 print(f"{method:6s} {settings:9s} stride {stride}: {total:7.2f} ms/frame ({row['fps']:6.1f} fps) "
-                      f"with prefetch; without segmentation {excl:6.2f} ms ({row['fps_excluding_segmentation']:6.1f}"
-                      f" fps: {stages}); peak RSS {row['peak_rss_mb']} MB; load {row['load_average_1min']}")
+                      f"with prefetch; without segmentation {excl:6.2f} ms, CPU {excl_cpu:.2f} ms "
+                      f"({row['fps_excluding_segmentation']:6.1f} fps; wall/CPU ms: {stages}); wall {wall:.2f} s = {row['wall_over_floor']:.2f}x the decode floor "
+                      f"{floor:.2f} s (loop {row['loop_over_floor']:.2f}x); peak RSS {row['peak_rss_mb']} MB; "
+                      f"load {row['load_average_1min']}", flush=True)
+                if prof is not None:
+                    print(profile_text(prof))
     print(f"recorded in {record('map', {'benchmark': 'map', 'runs': rows})}")
 
 

@@ -11,6 +11,7 @@ dataset:
   noise_sigma_m: 0.0
   noise_invalid_fraction: 0.0
   prefetch_frames: 2
+  read_workers: 0
 segmentation:
   method: masks
   masks_dir: null
@@ -328,3 +329,10 @@ plant_simulation:
   growth_fraction: 0.08
   turn_std_rad: 0.06
   elevation_std_rad: 0.05
+quantize:
+  method: static
+  calibration_frames: 16
+  calibration: minmax
+  per_channel: true
+  fit_input_to_frames: false
+  min_fruit_px: 0.0

@@ -24,7 +24,7 @@ def test_prefetched_keeps_order_propagates_errors_and_stops_early():
         return i * i
 
     assert list(prefetched(load, 6, 2)) == list(prefetched(load, 6, 0)) == [i * i for i in range(6)]
-    assert any(t.startswith("fruittrack-prefetch") for t in threads)
+    assert any(t.startswith("fruittrack-read") for t in threads)
 
     def failing(i):
         if i == 3:
@@ -39,6 +39,49 @@ def test_prefetched_keeps_order_propagates_errors_and_stops_early():
     stream = prefetched(load, 1000, 2)
     assert next(stream) == 0
     stream.close()  # shuts the worker down
+
+
+def test_prefetched_with_a_read_pool_keeps_order_and_runs_then_in_order_on_one_thread():
+    """Several readers finish out of order (the later items are quicker); the ordered step still sees 0, 1, 2..."""
+    import threading
+    import time
+
+    from fruittrack.session import prefetched
+
+    def load(i):
+        time.sleep(0.002 * (8 - i))
+        return i
+
+    seen, threads = [], set()
+
+    def then(i):
+        seen.append(i)
+        threads.add(threading.current_thread().name)
+        return -i
+
+    assert list(prefetched(load, 8, 4, workers=3, then=then)) == [-i for i in range(8)]
+    assert seen == list(range(8)) and len(threads) == 1 and threads.pop().startswith("fruittrack-segment")
+    assert list(prefetched(load, 8, 0, then=then)) == [-i for i in range(8)]
+
+
+def test_background_writer_writes_everything_and_raises_the_first_error(tmp_path):
+    from fruittrack.errors import OutputError
+    from fruittrack.session import BackgroundWriter
+
+    for limit in (0, 2):
+        w = BackgroundWriter(limit)
+        for k in range(5):
+            w.submit((tmp_path / f"{limit}_{k}.txt").write_text, str(k))
+        w.close()
+        assert [(tmp_path / f"{limit}_{k}.txt").read_text() for k in range(5)] == [str(k) for k in range(5)]
+
+    def fail():
+        raise OutputError("masks/000001.png: disk full")
+
+    w = BackgroundWriter(2)
+    w.submit(fail)
+    with pytest.raises(OutputError, match="disk full"):
+        w.close()
 
 
 def test_icp_input_is_what_resolve_records():

@@ -228,6 +228,32 @@ def map_cmd(seq: Path, out: Path, segmenter, model, poses, overwrite: bool, cfg)
     click.echo(result.summary_line())
 
 
+@cli.command("quantize")
+@click.argument("model", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--calib", "calib", type=click.Path(path_type=Path), required=True,
+              help="A sequence of the user's own frames: calibration (static) and the fruit sizes.")
+@click.option("--out", type=click.Path(dir_okay=True, path_type=Path), required=True, help="The INT8 .onnx file.")
+@click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
+@config_options
+@input_options
+def quantize_cmd(model: Path, calib: Path, out: Path, overwrite: bool, cfg) -> None:
+    """Write an INT8 copy of the YOLO-seg ONNX MODEL (settings: section quantize; see docs/onnx.md)."""
+    from .segmentation.onnx_yolo.quantize import quantize_sequence
+
+    if out.exists() and not overwrite:
+        raise click.UsageError(f"{out} exists; pass --overwrite to replace it")
+    if out.is_dir():
+        raise click.UsageError(f"{out} is a folder; expected the path of the .onnx file to write")
+    check = click.get_current_context().meta.get("config_path")
+    for what, p in (("MODEL", model), ("the --config file", check)):
+        if p is not None and Path(p).resolve() == out.resolve():
+            raise click.UsageError(f"--out {out} is {what}; write the quantised model to a new file")
+    rep = quantize_sequence(model, calib, out, cfg)
+    fruit = f"{rep.smallest_fruit_px:.0f} px" if rep.smallest_fruit_px else "none found"
+    click.echo(f"wrote {rep.out} ({rep.method} INT8, input {rep.input_hw[1]}x{rep.input_hw[0]}, "
+               f"{rep.calibration_frames} calibration frames, smallest fruit {fruit})")
+
+
 @cli.command("associate")
 @click.argument("ref", type=click.Path(path_type=Path))
 @click.argument("cur", type=click.Path(path_type=Path))

@@ -80,9 +80,11 @@ class DatasetConfig:
     # ``seed``.
     noise_sigma_m: NonNeg = 0.0
     noise_invalid_fraction: Annotated[float, Range(0, 1, hi_open=True)] = 0.0
-    # Frames read and segmented ahead in a background thread while the current one is registered and mapped
-    # (0 = everything in one thread). Same results either way.
+    # Frames read and segmented ahead in background threads while the current one is registered and mapped, and
+    # label PNGs waiting for the writer thread (0 = everything in one thread). Same results either way.
     prefetch_frames: NonNegInt = 2
+    # Threads that decode the frames' colour, depth and mask PNGs (0: one per core). Same results either way.
+    read_workers: NonNegInt = 0
 
 
 @dataclass
@@ -103,6 +105,27 @@ class OnnxConfig:
     # polygon: Ultralytics' masks.xy polygons filled at the image resolution (what the authors' code uses);
     # input: its mask bitmaps (masks.data) resized to the image; native: its retina_masks=True path.
     mask_mode: Literal["polygon", "input", "native"] = "polygon"
+
+
+@dataclass
+class QuantizeConfig:
+    """``fruittrack quantize``: a faster copy of a YOLO-seg ONNX model (segmentation/onnx_yolo/quantize.py; its
+    accuracy against the FP32 model is in benchmarks/results/onnx_speedups.md)."""
+
+    # static: INT8 weights and activations (QDQ), activation ranges calibrated on frames of --calib (the fast one);
+    # dynamic: INT8 weights only, no calibration (onnxruntime's dynamic conv is not faster than FP32 on x86);
+    # none: FP32, only the input-size rewrite below.
+    method: Literal["static", "dynamic", "none"] = "static"
+    # Calibration frames, spread evenly over the --calib sequence.
+    calibration_frames: PosInt = 16
+    calibration: Literal["minmax", "entropy", "percentile"] = "minmax"
+    per_channel: bool = True
+    # Off by default (the written model sees what the FP32 model sees). true: the input takes the frames' aspect
+    # at the model's scale (640x480 frames: 640x480 instead of 640x640, no letterbox pad).
+    fit_input_to_frames: bool = False
+    # 0: keep the model's scale. > 0: scale the input down as far as the smallest fruit the FP32 model finds in the
+    # calibration frames (5th percentile of the box sides) keeps this many pixels across (e.g. 24).
+    min_fruit_px: NonNeg = 0.0
 
 
 @dataclass
@@ -847,6 +870,7 @@ class Config:
     monocular: MonocularConfig = field(default_factory=MonocularConfig)
     organs: OrgansConfig = field(default_factory=OrgansConfig)
     plant_simulation: PlantSimulationConfig = field(default_factory=PlantSimulationConfig)
+    quantize: QuantizeConfig = field(default_factory=QuantizeConfig)
 
 
 # --------------------------------------------------------------------------------------------- loading

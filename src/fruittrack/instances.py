@@ -85,7 +85,7 @@ def observe_instances(det: Detections, depth_m: np.ndarray, K: np.ndarray, T_wor
         frame_index,
         np.array(cents, dtype=np.float64).reshape(-1, 3),
         det.boxes_xyxy[keep_idx].reshape(-1, 4),
-        det.masks[keep_idx],
+        det.masks if len(keep_idx) == len(det) else det.masks[keep_idx],  # all kept: no (K,H,W) copy
         np.array(diams, dtype=np.float64),
         np.array(border, dtype=bool),
         T_world_from_base,

@@ -10,6 +10,7 @@ the local map) or :class:`GivenPoses` (the recording's poses.txt); observe the f
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -32,25 +33,36 @@ Progress = Callable[[int, int], None] | None
 
 
 class StageTimer:
-    """Wall time per stage (``with timer("odometry"): ...``), summed over the frames."""
+    """Wall time per stage (``with timer("odometry"): ...``), summed over the frames, and the CPU time of the thread
+    that ran it (steadier than wall time on a shared machine)."""
 
     def __init__(self):
         self.total_s: dict[str, float] = defaultdict(float)
+        self.cpu_s: dict[str, float] = defaultdict(float)
+        self._lock = threading.Lock()  # the reader and writer threads time their stages too
+
+    def add(self, stage: str, seconds: float, cpu_seconds: float = 0.0) -> None:
+        with self._lock:
+            self.total_s[stage] += seconds
+            self.cpu_s[stage] += cpu_seconds
 
     def __call__(self, stage: str):
         timer = self
 
         class _T:
             def __enter__(self_inner):
-                self_inner.t0 = time.perf_counter()
+                self_inner.t0, self_inner.c0 = time.perf_counter(), time.thread_time()
 
             def __exit__(self_inner, *exc):
-                timer.total_s[stage] += time.perf_counter() - self_inner.t0
+                timer.add(stage, time.perf_counter() - self_inner.t0, time.thread_time() - self_inner.c0)
 
         return _T()
 
     def ms_per_frame(self, frames: int) -> dict:
         return {k: round(1000 * v / max(frames, 1), 3) for k, v in self.total_s.items()}
+
+    def cpu_ms_per_frame(self, frames: int) -> dict:
+        return {k: round(1000 * v / max(frames, 1), 3) for k, v in self.cpu_s.items()}
 
 
 @dataclass
@@ -80,34 +92,89 @@ def corrupt_depth(depth_m: np.ndarray, sigma_m: float, invalid_fraction: float, 
     return out
 
 
-def prefetched(load: Callable[[int], tuple], n: int, ahead: int, timer: StageTimer | None = None):
-    """Yield ``load(0) .. load(n-1)`` in order; with ``ahead > 0`` a worker thread computes the next ``ahead``
-    items while the caller works on the current one (image decoding, numpy and onnxruntime release the GIL)."""
+def _chain(read_future, then: Callable):
+    return then(read_future.result())
+
+
+def prefetched(load: Callable[[int], object], n: int, ahead: int, timer: StageTimer | None = None,
+               workers: int = 1, then: Callable | None = None):
+    """Yield ``load(0) .. load(n-1)`` (or ``then(load(i))``) in order.
+
+    ``ahead > 0``: up to ``ahead`` items are in flight while the caller works on the current one; ``load`` runs on
+    ``workers`` threads (image decoding, numpy and onnxruntime release the GIL), ``then`` on one more thread that
+    sees the items one at a time in their order (a segmenter with state, or one that uses every core itself).
+    The results do not depend on ``ahead`` or ``workers``."""
     if ahead <= 0:
         for i in range(n):
-            yield load(i)
+            yield load(i) if then is None else then(load(i))
         return
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fruittrack-prefetch")
+    pool = ThreadPoolExecutor(max_workers=max(workers, 1), thread_name_prefix="fruittrack-read")
+    serial = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fruittrack-segment") if then else None
     pending: deque = deque()
+
+    def submit(i: int):
+        fut = pool.submit(load, i)
+        pending.append(fut if serial is None else serial.submit(_chain, fut, then))
+
     try:
         for i in range(min(ahead, n)):
-            pending.append(pool.submit(load, i))
+            submit(i)
         for i in range(n):
             fut = pending.popleft()
             if i + ahead < n:
-                pending.append(pool.submit(load, i + ahead))
+                submit(i + ahead)
             t0 = time.perf_counter()
             item = fut.result()
             if timer is not None:
-                timer.total_s["wait"] += time.perf_counter() - t0
+                timer.add("wait", time.perf_counter() - t0)
             yield item
     finally:
         for fut in pending:
             fut.cancel()
-        pool.shutdown(wait=True, cancel_futures=True)
+        for ex in (serial, pool):
+            if ex is not None:
+                ex.shutdown(wait=True, cancel_futures=True)
+
+
+class BackgroundWriter:
+    """Writes (``submit(fn, *args)``) on one thread, at most ``limit`` waiting; :meth:`close` waits for all and
+    raises the first error. ``limit`` 0 writes at once, in the caller's thread."""
+
+    def __init__(self, limit: int):
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.limit = limit
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fruittrack-write") if limit > 0 else None
+        self._pending: deque = deque()
+
+    def submit(self, fn: Callable, *args) -> None:
+        if self._pool is None:
+            fn(*args)
+            return
+        self._pending.append(self._pool.submit(fn, *args))
+        while len(self._pending) > self.limit:
+            self._pending.popleft().result()
+
+    def close(self) -> None:
+        try:
+            while self._pending:
+                self._pending.popleft().result()
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def read_workers(n: int) -> int:
+    """``dataset.read_workers``: ``n``, or one per core this process may run on when 0."""
+    import os
+
+    if n > 0:
+        return n
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 # ------------------------------------------------------------------------------------------- points of a frame
@@ -299,38 +366,55 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker: Tracker, p
     n = len(seq)
     t_start = time.perf_counter()
 
-    def load(i: int):
+    def read(i: int):
         with timer("read"):
             frame = seq.frame(i)
             if d.noise_sigma_m > 0 or d.noise_invalid_fraction > 0:
                 frame.depth_m = corrupt_depth(frame.depth_m, d.noise_sigma_m, d.noise_invalid_fraction, cfg.seed, i)
+        return frame
+
+    def segment(frame):
         with timer("segmentation"):
             return frame, segmenter(frame)
 
-    for i, (frame, det) in enumerate(prefetched(load, n, d.prefetch_frames, timer)):
-        with timer("points"):
-            points = frame_points(frame.depth_m, cam, cfg, i, poses.depth_max_m, poses.image_stride)
-        with timer("odometry"):
-            T, registered = poses.pose(i, frame, points)
-        if reference is not None:
-            with timer("registration"):
-                T = reference.pose(i, T, points.points_base[registered])
-        T_all.append(T)
-        with timer("mapping"):
-            poses.keep_far(T, points)
-        with timer("points"):
-            points = map_points(points, poses.image_stride, frame.depth_m, cam, cfg, i)
-        with timer("tracking"):
-            obs, keep = observe_frame(det, frame, T, i, cam, cfg)
-            ids = tracker.step(obs)
-            labels_img = paint_labels(obs.masks, ids, det.scores[keep], frame.depth_m.shape, obs.windows)
-        with timer("mapping"):
-            vmap.integrate(transform(T, points.points_base), frame.rgb[points.v, points.u],
-                           labels_img[points.v, points.u])
+    def write(path: Path, labels_img: np.ndarray) -> None:
         with timer("write"):
-            write_label_png(masks_out / f"{frame.stem}.png", labels_img)
-        frame_ids.append(np.unique(ids))
-        if progress:
-            progress(i + 1, n)
+            write_label_png(path, labels_img)
+
+    # A segmenter without state that is just more decoding (the masks folder) runs in the read pool; any other
+    # (the onnx model uses the cores itself, the emulator keeps per-fruit state) sees the frames in order on its
+    # own thread.
+    parallel = bool(getattr(segmenter, "thread_safe", False))
+    frames = prefetched((lambda i: segment(read(i))) if parallel else read, n, d.prefetch_frames, timer,
+                        read_workers(d.read_workers), None if parallel else segment)
+    writer = BackgroundWriter(d.prefetch_frames)
+    try:
+        for i, (frame, det) in enumerate(frames):
+            with timer("points"):
+                points = frame_points(frame.depth_m, cam, cfg, i, poses.depth_max_m, poses.image_stride)
+            with timer("odometry"):
+                T, registered = poses.pose(i, frame, points)
+            if reference is not None:
+                with timer("registration"):
+                    T = reference.pose(i, T, points.points_base[registered])
+            T_all.append(T)
+            with timer("mapping"):
+                poses.keep_far(T, points)
+            with timer("points"):
+                points = map_points(points, poses.image_stride, frame.depth_m, cam, cfg, i)
+            with timer("tracking"):
+                obs, keep = observe_frame(det, frame, T, i, cam, cfg)
+                ids = tracker.step(obs)
+                labels_img = paint_labels(obs.masks, ids, det.scores[keep], frame.depth_m.shape, obs.windows)
+            with timer("mapping"):
+                vmap.integrate(transform(T, points.points_base), frame.rgb[points.v, points.u],
+                               labels_img[points.v, points.u])
+            writer.submit(write, masks_out / f"{frame.stem}.png", labels_img)
+            frame_ids.append(np.unique(ids))
+            if progress:
+                progress(i + 1, n)
+    finally:
+        frames.close()
+        writer.close()
     return SessionRun(np.array(T_all).reshape(-1, 4, 4), vmap, frame_ids, timer, poses.failures,
                       time.perf_counter() - t_start, poses.far_points(), dict(poses.log), poses.gate_only)

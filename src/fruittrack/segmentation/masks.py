@@ -12,6 +12,8 @@ from .base import Detections, detections_from_label_image
 class MaskFolderSegmenter:
     """Each id of ``<folder>/<stem>.png`` is one detection; the ids themselves are discarded."""
 
+    thread_safe = True  # no state: frames may be read in any order, on several threads (session.run_session)
+
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
         if not self.folder.is_dir():

@@ -1,0 +1,294 @@
+"""``fruittrack quantize``: a faster copy of a YOLO-seg ONNX model for the CPU (issue 19).
+
+Two independent speed-ups, each measured against the FP32 model's own predictions in
+``benchmarks/bench_onnx_speedups.py`` (results/onnx_speedups.md):
+
+* **INT8** with ``onnxruntime.quantization``: ``static`` (QDQ format, activations calibrated on letterboxed frames
+  of the user's own sequence; per-channel weights) or ``dynamic`` (weights only, activations quantised at run
+  time; no calibration frames, but onnxruntime's dynamic conv kernels are slower than FP32 on x86).
+* **Input size** (off unless asked for): an Ultralytics export letterboxes every frame into a square, e.g. a 640x480
+  frame into 640x640 with 160 grey rows. ``fit_input_to_frames`` rewrites the graph's input to the frames' aspect
+  (640x480: a quarter less compute at the same scale); ``min_fruit_px`` additionally scales the input down as long
+  as the smallest fruit the FP32 model finds in the calibration frames keeps that many pixels across in the network
+  input. Only a few constants of a YOLOv8/11 head depend on the input size (the anchor grid, its strides and two
+  reshape shapes of the DFL); they are recomputed and checked against the originals before anything is written.
+
+``onnx`` (the ONNX protobuf library, which ``onnxruntime.quantization`` needs) is imported here only: install it with
+``pip install onnx`` (the ``quantize`` extra) to use this command.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Iterable
+
+import numpy as np
+
+from ...errors import ConfigError, ModelError, OutputError
+
+if TYPE_CHECKING:
+    from ...config import QuantizeConfig
+
+log = logging.getLogger(__name__)
+
+STRIDES = (8, 16, 32)  # the three detection scales of a YOLOv8/11 head
+
+
+def _import_onnx():
+    try:
+        import onnx
+        from onnxruntime import quantization  # noqa: F401  (needs onnx too)
+    except ImportError:
+        raise ConfigError("fruittrack quantize needs the 'onnx' package: pip install onnx "
+                          "(or pip install 'fruittrack[quantize]')") from None
+    return onnx
+
+
+# --------------------------------------------------------------------------------------------- input size
+
+
+def anchor_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ultralytics' ``make_anchors`` for an ``h x w`` input: cell centres ``(1, 2, A)`` (x, y in cells) and the
+    stride of each anchor ``(1, A)``, scales 8, 16, 32 in that order, rows outer."""
+    points, strides = [], []
+    for s in STRIDES:
+        ys, xs = np.meshgrid(np.arange(h // s) + 0.5, np.arange(w // s) + 0.5, indexing="ij")
+        points.append(np.stack([xs.ravel(), ys.ravel()]))
+        strides.append(np.full(xs.size, float(s)))
+    return np.concatenate(points, 1)[None].astype(np.float32), np.concatenate(strides)[None].astype(np.float32)
+
+
+def resize_input(model, h: int, w: int, path: Path) -> None:
+    """Rewrite ``model`` (an onnx ModelProto with a static square-or-not input) in place to an ``h x w`` input.
+
+    Every initializer that depends on the anchor count is recognised by value (the anchor grid, the strides, the
+    DFL reshape shapes) and replaced; anything else with the anchor count in it means a head this function does
+    not know, and nothing is changed."""
+    from onnx import numpy_helper
+
+    inp = model.graph.input[0]
+    dims = inp.type.tensor_type.shape.dim
+    h0, w0 = int(dims[2].dim_value), int(dims[3].dim_value)
+    if h0 <= 0 or w0 <= 0:
+        raise ModelError(f"{path}: the input size is dynamic; resizing needs a static export")
+    if h % STRIDES[-1] or w % STRIDES[-1]:
+        raise ConfigError(f"input size {h}x{w} must be a multiple of {STRIDES[-1]}")
+    a0 = anchor_grid(h0, w0)
+    a1 = anchor_grid(h, w)
+    n0, n1 = a0[1].shape[1], a1[1].shape[1]
+    replaced = {"anchors": 0, "strides": 0, "shapes": 0}
+    for init in model.graph.initializer:
+        arr = numpy_helper.to_array(init)
+        new = None
+        if arr.shape == a0[0].shape and np.array_equal(arr, a0[0]):
+            new, key = a1[0], "anchors"
+        elif arr.shape == a0[1].shape and np.array_equal(arr, a0[1]):
+            new, key = a1[1], "strides"
+        elif arr.dtype == np.int64 and arr.ndim == 1 and n0 in arr.tolist():
+            new, key = np.where(arr == n0, n1, arr).astype(np.int64), "shapes"
+        elif n0 in arr.shape:
+            raise ModelError(f"{path}: initializer {init.name} {list(arr.shape)} depends on the input size in a way "
+                             "fruittrack does not recognise; cannot resize this model's input")
+        if new is not None:
+            init.CopyFrom(numpy_helper.from_array(new.astype(arr.dtype), init.name))
+            replaced[key] += 1
+    if not replaced["anchors"] or not replaced["strides"]:
+        raise ModelError(f"{path}: no YOLOv8/11 anchor grid for a {h0}x{w0} input found; cannot resize its input")
+    dims[2].dim_value, dims[3].dim_value = h, w
+    for out in model.graph.output:  # output shapes are re-inferred by onnxruntime; drop the stale static ones
+        for d in out.type.tensor_type.shape.dim:
+            d.dim_param, d.dim_value = "", 0
+            d.ClearField("dim_value")
+            d.ClearField("dim_param")
+    del model.graph.value_info[:]
+    meta = {p.key: p for p in model.metadata_props}
+    if "imgsz" in meta:
+        meta["imgsz"].value = f"[{h}, {w}]"
+    log.info("%s: input %dx%d -> %dx%d (%d -> %d anchors)", path, h0, w0, h, w, n0, n1)
+
+
+def input_size_for(frame_hw: tuple[int, int], model_hw: tuple[int, int], fit_to_frames: bool,
+                   smallest_fruit_px: float | None, min_fruit_px: float, stride: int = STRIDES[-1]) -> tuple[int, int]:
+    """The network input (h, w): the model's own; or the frames' aspect at the model's letterbox scale
+    (``fit_to_frames``); either scaled down as far as the smallest fruit (``smallest_fruit_px`` across in the image)
+    keeps ``min_fruit_px`` pixels across in the input (``min_fruit_px`` 0: never scaled down, never up).
+    Sides are rounded up to multiples of ``stride``."""
+    fh, fw = frame_hw
+    mh, mw = model_hw
+    r0 = min(mh / fh, mw / fw)  # the letterbox's scale
+    r = min(r0, min_fruit_px / smallest_fruit_px) if min_fruit_px > 0 and smallest_fruit_px else r0
+
+    def up(x: float) -> int:
+        return max(stride, int(np.ceil(x / stride - 1e-9)) * stride)
+
+    if fit_to_frames:
+        return up(fh * r), up(fw * r)
+    return (mh, mw) if r == r0 else (up(mh * r / r0), up(mw * r / r0))
+
+
+# --------------------------------------------------------------------------------------------- INT8
+
+
+@dataclass
+class QuantizeReport:
+    """What :func:`quantize_model` wrote: input size, calibration frames used, smallest fruit seen (pixels)."""
+
+    out: Path
+    method: str
+    input_hw: tuple[int, int]
+    calibration_frames: int
+    smallest_fruit_px: float | None
+
+
+def decode_tail(model) -> list[str]:
+    """Names of the nodes that stay FP32: those after the last real convolution on every path to an output.
+
+    A YOLO head concatenates box coordinates in input pixels (0..640) with class probabilities (0..1) into output0;
+    one INT8 scale for both rounds every score to 0 (measured: no detection left). The decode after the
+    convolutions (reshapes, concatenations, the DFL's softmax and fixed expectation convolution, the sigmoid, the
+    anchor arithmetic) is a small share of the time, so it runs in FP32 and the convolutions in INT8."""
+    from onnx import numpy_helper
+
+    inits = {i.name: i for i in model.graph.initializer}
+
+    def real_conv(node) -> bool:
+        if node.op_type not in ("Conv", "ConvTranspose"):
+            return False
+        w = inits.get(node.input[1]) if len(node.input) > 1 else None
+        if w is None:
+            return True
+        a = numpy_helper.to_array(w)  # the DFL's 1x1 convolution holds the bin indices 0..15: a fixed expectation
+        return not (a.shape[0] == 1 and np.array_equal(a.ravel(), np.arange(a.size)))
+
+    consumers: dict[str, list] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    feeds_conv: dict[str, bool] = {}
+
+    def reaches_conv(node) -> bool:  # some path from this node's outputs passes a real convolution
+        if node.name in feeds_conv:
+            return feeds_conv[node.name]
+        feeds_conv[node.name] = False  # a graph is acyclic; this only guards the recursion
+        found = any(real_conv(c) or reaches_conv(c) for out in node.output for c in consumers.get(out, []))
+        feeds_conv[node.name] = found
+        return found
+
+    import sys
+
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(max(limit, 10 * len(model.graph.node)))
+    try:
+        return [n.name for n in model.graph.node if not real_conv(n) and not reaches_conv(n)]
+    finally:
+        sys.setrecursionlimit(limit)
+
+
+class _Calibration:
+    """``onnxruntime.quantization.CalibrationDataReader`` over preprocessed input tensors."""
+
+    def __init__(self, name: str, tensors: list[np.ndarray]):
+        self._name, self._it = name, iter(tensors)
+
+    def get_next(self):
+        t = next(self._it, None)
+        return None if t is None else {self._name: t}
+
+
+def smallest_fruit_px(sizes_px: Iterable[float], quantile: float = 0.05) -> float | None:
+    """The small end (``quantile``) of the fruits' sizes across (pixels): a robust 'smallest fruit'."""
+    sizes = np.asarray(list(sizes_px), float)
+    return float(np.quantile(sizes, quantile)) if len(sizes) else None
+
+
+def _write_atomic(out: Path, write) -> None:
+    """``write(tmp_path)`` then rename to ``out``: an interrupted run leaves no half-written model."""
+    out = Path(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.tmp-", suffix=".onnx", dir=out.parent)
+        os.close(fd)
+    except OSError as e:
+        raise OutputError(f"{out}: cannot write the model ({e.strerror})") from None
+    try:
+        write(Path(tmp))
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def quantize_model(model_path: Path, out: Path, calib_rgb: Iterable[np.ndarray], cfg: "QuantizeConfig",
+                   onnx_cfg) -> QuantizeReport:
+    """Write an INT8 (method ``static`` or ``dynamic``; ``none``: FP32) and, when ``cfg`` asks, resized copy of ``model_path`` to ``out``.
+
+    ``calib_rgb``: RGB frames (H,W,3) of the user's sequence; the FP32 model (``onnx_cfg``'s thresholds) measures
+    the fruit sizes on them, and static quantisation calibrates its activation ranges on them, letterboxed to the
+    written model's input size."""
+    onnx = _import_onnx()
+    from onnxruntime.quantization import (CalibrationMethod, QuantFormat, QuantType, quantize_dynamic,
+                                          quantize_static)
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from .segmenter import YoloOnnxSegmenter
+
+    fp32 = YoloOnnxSegmenter(model_path, onnx_cfg)
+    frames = list(calib_rgb)
+    if not frames:
+        raise ConfigError("no calibration frames: the --calib sequence is empty")
+    sizes = []
+    for rgb in frames:
+        det = fp32(rgb)
+        b = det.boxes_xyxy
+        sizes.extend(np.minimum(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]).tolist())
+    small = smallest_fruit_px(sizes)
+    h, w = input_size_for(frames[0].shape[:2], (fp32.in_h, fp32.in_w), cfg.fit_input_to_frames, small,
+                          cfg.min_fruit_px)
+    with tempfile.TemporaryDirectory(prefix="fruittrack-quantize-") as tmp:
+        src = Path(tmp) / "fp32.onnx"
+        model = onnx.load(str(model_path))
+        if (h, w) != (fp32.in_h, fp32.in_w):
+            resize_input(model, h, w, model_path)
+        onnx.save(model, str(src))
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+        if cfg.method == "none":
+            def write(tmp_out: Path) -> None:
+                onnx.save(model, str(tmp_out))
+        elif cfg.method == "dynamic":
+            def write(tmp_out: Path) -> None:
+                quantize_dynamic(str(pre), str(tmp_out), weight_type=QuantType.QUInt8)
+        else:
+            resized = YoloOnnxSegmenter(src, onnx_cfg)
+            tensors = [resized.preprocess(rgb)[0] for rgb in frames]
+            method = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
+                      "percentile": CalibrationMethod.Percentile}[cfg.calibration]
+
+            def write(tmp_out: Path) -> None:
+                quantize_static(str(pre), str(tmp_out), _Calibration(resized.input_name, tensors),
+                                quant_format=QuantFormat.QDQ, per_channel=cfg.per_channel,
+                                nodes_to_exclude=decode_tail(onnx.load(str(pre))),
+                                activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                                calibrate_method=method)
+        _write_atomic(out, write)
+    return QuantizeReport(Path(out), cfg.method, (h, w), len(frames), small)
+
+
+def calibration_indices(n: int, k: int) -> np.ndarray:
+    """``k`` frame indices spread evenly over ``n`` frames (all of them when ``n <= k``)."""
+    return np.unique(np.linspace(0, n - 1, min(n, k)).round().astype(int)) if n else np.zeros(0, int)
+
+
+def quantize_sequence(model_path: Path, calib_dir: Path, out: Path, cfg) -> QuantizeReport:
+    """:func:`quantize_model` with ``cfg.quantize.calibration_frames`` frames of the recording ``calib_dir`` (any
+    format ``fruittrack map`` reads) and the thresholds of ``cfg.segmentation.onnx``."""
+    from ...dataloaders import open_from_config
+
+    seq = open_from_config(Path(calib_dir), cfg)
+    idx = calibration_indices(len(seq), cfg.quantize.calibration_frames)
+    return quantize_model(Path(model_path), Path(out), (seq.read_rgb(int(i)) for i in idx), cfg.quantize,
+                          cfg.segmentation.onnx)
