@@ -92,6 +92,8 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true", help="cProfile the one-thread run (printed)")
     args = ap.parse_args()
 
+    from fruittrack.session import read_workers
+
     seq = simulated_session(f"bench_map_{args.frames}", args.frames)[0]
     rows = []
     methods = ["masks"] + (["onnx"] if args.onnx else [])
@@ -107,6 +109,9 @@ def main() -> None:
                 prof = cProfile.Profile() if args.profile else None
                 serial, _ = _run(seq, sets + ["dataset.prefetch_frames=0"], prof)
                 total = 1000.0 * res.seconds / max(res.frames, 1)
+                # No schedule beats the CPU work of the loop spread over every core: the floor of this design.
+                cpu_bound = sum(v for k, v in res.stage_cpu_ms.items() if k != "wait") * res.frames / 1e3 \
+                    / read_workers(0)
                 excl = sum(serial.stage_ms.get(k, 0.0) for k in CPU_STAGES)
                 excl_cpu = sum(serial.stage_cpu_ms.get(k, 0.0) for k in CPU_STAGES)
                 row = {"segmenter": method, "settings": settings, "stride": stride, "frames": res.frames,
@@ -117,6 +122,7 @@ def main() -> None:
                        "stage_cpu_ms_without_prefetch": serial.stage_cpu_ms,
                        "wall_s": round(wall, 3), "loop_s": round(res.seconds, 3), "decode_floor_s": round(floor, 3),
                        "wall_over_floor": round(wall / floor, 3), "loop_over_floor": round(res.seconds / floor, 3),
+                       "loop_cpu_bound_s": round(cpu_bound, 3), "cpu_bound_over_floor": round(cpu_bound / floor, 3),
                        "stage_ms": res.stage_ms, "stage_ms_without_prefetch": serial.stage_ms,
                        "peak_rss_mb": round(peak_rss_mb(), 1), "load_average_1min": round(os.getloadavg()[0], 2)}
                 rows.append(row)
@@ -125,7 +131,8 @@ def main() -> None:
                 print(f"{method:6s} {settings:9s} stride {stride}: {total:7.2f} ms/frame ({row['fps']:6.1f} fps) "
                       f"with prefetch; without segmentation {excl:6.2f} ms, CPU {excl_cpu:.2f} ms "
                       f"({row['fps_excluding_segmentation']:6.1f} fps; wall/CPU ms: {stages}); wall {wall:.2f} s = {row['wall_over_floor']:.2f}x the decode floor "
-                      f"{floor:.2f} s (loop {row['loop_over_floor']:.2f}x); peak RSS {row['peak_rss_mb']} MB; "
+                      f"{floor:.2f} s (loop {row['loop_over_floor']:.2f}x; the loop's CPU time over the cores "
+                      f"{cpu_bound:.2f} s = {row['cpu_bound_over_floor']:.2f}x); peak RSS {row['peak_rss_mb']} MB; "
                       f"load {row['load_average_1min']}", flush=True)
                 if prof is not None:
                     print(profile_text(prof))

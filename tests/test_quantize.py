@@ -1,0 +1,103 @@
+"""``fruittrack quantize`` (segmentation/onnx_yolo/quantize.py): the input-size rewrite, the FP32 decode tail, the
+input size rule and the command end to end on the shared apple model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+onnx = pytest.importorskip("onnx", reason="the onnx package is needed to read and write models")
+from onnx import numpy_helper  # noqa: E402
+from conftest import DATA, MODELS, needs_shared  # noqa: E402
+
+from fruittrack.cli import main  # noqa: E402
+from fruittrack.config import Config, OnnxConfig  # noqa: E402
+from fruittrack.io import read_rgb  # noqa: E402
+from fruittrack.segmentation.onnx_yolo.quantize import (anchor_grid, calibration_indices, decode_tail,  # noqa: E402
+                                                        input_size_for, quantize_model)
+
+MODEL = MODELS / "apple_yolov8n_seg.onnx"
+ORCHARD = DATA / "grap_orchard" / "t121804"
+needs_model = needs_shared(MODEL, ORCHARD)
+
+
+def test_input_size_rule():
+    # off: the model's own input, whatever the fruit size
+    assert input_size_for((480, 640), (640, 640), False, 13.0, 0.0) == (640, 640)
+    # the frames' aspect at the letterbox scale (no pad rows)
+    assert input_size_for((480, 640), (640, 640), True, None, 0.0) == (480, 640)
+    assert input_size_for((1080, 1920), (640, 640), True, None, 0.0) == (384, 640)  # 360 rounded up to 32
+    # fruits of 48 px across keep 24 px at half the scale; never scaled up for small fruits
+    assert input_size_for((480, 640), (640, 640), True, 48.0, 24.0) == (256, 320)
+    assert input_size_for((480, 640), (640, 640), False, 48.0, 24.0) == (320, 320)
+    assert input_size_for((480, 640), (640, 640), True, 13.0, 24.0) == (480, 640)
+    assert list(calibration_indices(100, 4)) == [0, 33, 66, 99] and list(calibration_indices(3, 16)) == [0, 1, 2]
+
+
+@needs_model
+def test_anchor_grid_is_the_exported_one_and_the_decode_tail_stays_fp32():
+    m = onnx.load(str(MODEL))
+    arrays = [numpy_helper.to_array(i) for i in m.graph.initializer]
+    points, strides = anchor_grid(640, 640)
+    assert any(a.shape == points.shape and np.array_equal(a, points) for a in arrays)
+    assert any(a.shape == strides.shape and np.array_equal(a, strides) for a in arrays)
+    tail = set(decode_tail(m))
+    final = {n.name for n in m.graph.node if "output0" in n.output}
+    assert final <= tail  # the concatenation of pixels and scores
+    assert "/model.22/dfl/conv/Conv" in tail  # the DFL's fixed expectation
+    convs = [n.name for n in m.graph.node if n.op_type == "Conv" and "dfl" not in n.name]
+    assert convs and not tail & set(convs)  # every learnt convolution is quantised
+
+
+def _match_rate(a, b) -> tuple[float, float]:
+    """Share of a's boxes with a box of b at IoU >= 0.9, and the worst best-IoU."""
+    best = []
+    for box in a.boxes_xyxy:
+        lt = np.maximum(box[:2], b.boxes_xyxy[:, :2])
+        rb = np.minimum(box[2:], b.boxes_xyxy[:, 2:])
+        inter = np.prod(np.clip(rb - lt, 0, None), axis=1)
+        area = lambda x: (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])  # noqa: E731
+        best.append(float((inter / (area(box) + area(b.boxes_xyxy) - inter)).max()))
+    return float(np.mean(np.array(best) >= 0.9)), min(best)
+
+
+@needs_model
+def test_fitted_input_finds_the_same_fruits(tmp_path):
+    """The rewritten 640x384 graph (1920x1080 frames) on the real orchard frame: the FP32 model's detections at the
+    same places. A wrong anchor grid or stride would move every box."""
+    from fruittrack.segmentation.onnx_yolo import YoloOnnxSegmenter
+
+    rgb = read_rgb(ORCHARD / "rgb" / "000000.png")
+    cfg = Config().quantize
+    cfg.method, cfg.fit_input_to_frames = "none", True
+    rep = quantize_model(MODEL, tmp_path / "fit.onnx", [rgb], cfg, OnnxConfig())
+    assert rep.input_hw == (384, 640) and 20 < rep.smallest_fruit_px < 80
+    ref = YoloOnnxSegmenter(MODEL, OnnxConfig())(rgb)
+    fit = YoloOnnxSegmenter(tmp_path / "fit.onnx", OnnxConfig())
+    det = fit(rgb)
+    assert (fit.in_h, fit.in_w) == (384, 640) and len(ref) > 30
+    share, _ = _match_rate(ref, det)
+    assert share >= 0.85, share
+    assert abs(len(det) - len(ref)) <= 0.15 * len(ref)
+
+
+@needs_model
+def test_quantize_command_writes_a_loadable_model_and_refuses_bad_input(tmp_path, capsys):
+    from fruittrack.segmentation.onnx_yolo import YoloOnnxSegmenter
+
+    out = tmp_path / "int8.onnx"
+    args = ["quantize", str(MODEL), "--calib", str(ORCHARD), "--out", str(out), "--set", "quantize.method=dynamic"]
+    assert main(args) == 0
+    assert "dynamic INT8, input 640x640, 1 calibration frames" in capsys.readouterr().out
+    rgb = read_rgb(ORCHARD / "rgb" / "000000.png")
+    share, _ = _match_rate(YoloOnnxSegmenter(MODEL, OnnxConfig())(rgb), YoloOnnxSegmenter(out, OnnxConfig())(rgb))
+    assert share >= 0.8
+    assert main(args) == 2  # exists, no --overwrite
+    assert "exists" in capsys.readouterr().err
+    assert main(["quantize", str(tmp_path / "none.onnx"), "--calib", str(ORCHARD), "--out",
+                 str(tmp_path / "x.onnx")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "none.onnx" in err[0] and not (tmp_path / "x.onnx").exists()
+    assert not list(Path(tmp_path).glob(".*tmp*"))  # no temporary file left behind
