@@ -28,10 +28,20 @@ def _drift(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
     return dist, float(np.linalg.norm(G[-1, :3, 3] - E[-1, :3, 3]))
 
 
-def run(frames, gt, cfg, repeat: int, workers: int, camera=None) -> dict:
+def run(frames, gt, cfg, repeat: int, workers: int, camera=None, profile: bool = False) -> dict:
     from fruittrack.odometry import Tuning, make_odometry
 
     best = None
+    if profile:  # once more under cProfile, not timed
+        import cProfile
+        import pstats
+
+        prof, odo = cProfile.Profile(), make_odometry(cfg, camera=camera, tuning=Tuning(workers=workers))
+        prof.enable()
+        for pts in frames:
+            odo.register_frame(pts)
+        prof.disable()
+        pstats.Stats(prof).sort_stats("tottime").print_stats(18)
     for _ in range(repeat):
         odo = make_odometry(cfg, camera=camera, tuning=Tuning(workers=workers))
         wall, cpu, est = [], [], []
@@ -66,9 +76,13 @@ def main() -> None:
     ap.add_argument("--stride", type=int, nargs="+", default=[8, 4, 2])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--workers", type=int, default=1, help="cKDTree query threads")
+    ap.add_argument("--set", dest="extra", nargs="*", default=[], metavar="SECTION.KEY=VALUE",
+                    help="settings for every run, e.g. the authors' odometry.depth_max_m=1.0 "
+                         "dataset.stride_jitter=false")
+    ap.add_argument("--profile", action="store_true", help="cProfile register_frame at the first stride (printed)")
     args = ap.parse_args()
 
-    from fruittrack.config import Config
+    from fruittrack.config import load_config
     from fruittrack.io import Sequence
     from fruittrack.odometry import icp_depth_range_m, icp_voxel_sizes_m, voxel_downsample_indices
     from fruittrack.session import frame_points, icp_input
@@ -79,7 +93,7 @@ def main() -> None:
     rows = []
     variants = [(s, "point_to_plane") for s in args.stride] + [(8, "point_to_point")]
     for stride, residual in variants:
-        cfg = Config()
+        cfg = load_config(None, list(args.extra))
         cfg.dataset.image_stride = stride
         cfg.odometry.residual = residual
         t0 = time.perf_counter()
@@ -92,7 +106,9 @@ def main() -> None:
                "points_per_frame": round(float(np.mean([len(f) for f in frames])), 1),
                "icp_source_points_per_frame": round(float(np.mean(src)), 1),
                "depth_to_points_ms": round(points_ms, 3), "workers": args.workers,
-               **run(frames, seq.gt_poses, cfg, args.repeat, args.workers, cam)}
+               "settings": args.extra,
+               **run(frames, seq.gt_poses, cfg, args.repeat, args.workers, cam,
+                     args.profile and (stride, residual) == variants[0])}
         rows.append(row)
         print(f"stride {stride} {residual:14s}: {row['points_per_frame']:7.0f} pts -> "
               f"{row['icp_source_points_per_frame']:5.0f}"

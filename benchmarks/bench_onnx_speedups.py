@@ -12,7 +12,7 @@ the inference alone; the variants take turns frame by frame, and the best of --r
 median (other agents share the machine: the load is printed and recorded). Accuracy, against the FP32 model at
 the same thresholds (conf 0.5): detections matched one to one by box IoU (Hungarian), recall = share of the FP32
 detections matched with box IoU >= 0.5, precision likewise, mean box IoU and mean mask IoU of the matched pairs.
-Writes benchmarks/results/onnx_speedups.json (with the machine) and prints a markdown table.
+Appends to benchmarks/results/onnx_speedups.json (with the machine), writes the tables to onnx_speedups.md.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import ROOT, record, simulated_session
+from common import ROOT, machine, record, simulated_session
 
 SHARED = Path(os.environ.get("FRUITTRACK_SHARED", ROOT.parent / "shared"))
 MODEL = SHARED / "models" / "apple_yolov8n_seg.onnx"
@@ -106,7 +106,11 @@ def build_variants(calib: Path, tmp: Path, model: Path) -> dict:
     return out
 
 
-def match(ref, det) -> dict:
+def frames_index(frames: list, f) -> int:
+    return next(i for i, g in enumerate(frames) if g is f)
+
+
+def match(ref, det, masks: bool = True) -> dict:
     """One-to-one matching of ``det`` to the reference detections by box IoU: counts and mean IoUs."""
     from scipy.optimize import linear_sum_assignment
 
@@ -122,18 +126,40 @@ def match(ref, det) -> dict:
     ok = iou[r, c] >= 0.5
     r, c = r[ok], c[ok]
     mask_iou = []
-    for i, j in zip(r, c):
+    for i, j in zip(r, c) if masks else ():
         m1, m2 = ref.masks[i], det.masks[j]
         union = np.count_nonzero(m1 | m2)
         mask_iou.append(np.count_nonzero(m1 & m2) / union if union else 1.0)
     return {"ref": len(a), "det": len(b), "matched": len(r), "box_iou": iou[r, c].tolist(), "mask_iou": mask_iou}
 
 
-def measure(segs: dict, frames: list, rounds: int) -> dict:
+def annotated_boxes(folder: Path):
+    """The orchard frame's annotated apples (boxes.csv, xywh pixels; the tennis balls 18 and 19 left out) as a
+    Detections-like object with boxes only, or None."""
+    import csv
+    from types import SimpleNamespace
+
+    path = folder / "boxes.csv"
+    if not path.is_file():
+        return None
+    rows = [r for r in csv.DictReader(path.open()) if r["id"] not in ("18", "19")]
+    b = np.array([[float(r["x"]), float(r["y"]), float(r["x"]) + float(r["w"]), float(r["y"]) + float(r["h"])]
+                  for r in rows]).reshape(-1, 4)
+    return SimpleNamespace(boxes_xyxy=b, masks=None)
+
+
+def gt_recall(gt, det) -> tuple[int, int]:
+    """(annotated fruits matched by a detection with box IoU >= 0.5, annotated fruits)."""
+    m = match(gt, det, masks=False)
+    return m["matched"], m["ref"]
+
+
+def measure(segs: dict, frames: list, rounds: int, gts: list | None = None) -> dict:
     """Per variant: call / inference ms (min and median over rounds x frames, variants interleaved) and the
-    accuracy against ``fp32`` on every frame."""
+    accuracy against ``fp32`` on every frame (and against the annotated boxes ``gts`` where given)."""
     times = {k: {"call": [], "infer": []} for k in segs}
     acc = {k: [] for k in segs}
+    gt_hits = {k: [0, 0] for k in segs}
     for s in segs.values():
         s(frames[0])  # warm-up
     for r in range(rounds):
@@ -147,6 +173,10 @@ def measure(segs: dict, frames: list, rounds: int) -> dict:
                 if r == 0:
                     ref = det if name == "fp32" else ref
                     acc[name].append(match(ref, det))
+                    if gts is not None and gts[frames_index(frames, f)] is not None:
+                        hit, total = gt_recall(gts[frames_index(frames, f)], det)
+                        gt_hits[name][0] += hit
+                        gt_hits[name][1] += total
     out = {}
     for name in segs:
         m = acc[name]
@@ -165,6 +195,7 @@ def measure(segs: dict, frames: list, rounds: int) -> dict:
             "mean_box_iou": round(float(np.mean(box)), 4) if box else None,
             "mean_mask_iou": round(float(np.mean(mask)), 4) if mask else None,
             "min_mask_iou": round(float(np.min(mask)), 4) if mask else None,
+            "annotated_recall": f"{gt_hits[name][0]}/{gt_hits[name][1]}" if gt_hits[name][1] else "",
         }
     return out
 
@@ -172,11 +203,13 @@ def measure(segs: dict, frames: list, rounds: int) -> dict:
 def table(name: str, res: dict, load: tuple) -> str:
     lines = [f"### {name} (load average {load[0]:.2f} -> {load[1]:.2f} on {os.cpu_count()} cores)", "",
              "| variant | input | call ms min / median | inference ms min / median | frames/s (min call) | "
-             "recall % | precision % | mean box IoU | mean mask IoU | min mask IoU |", "|---" * 10 + "|"]
+             "recall % | precision % | mean box IoU | mean mask IoU | min mask IoU | annotated apples found |",
+             "|---" * 11 + "|"]
     for v, r in res.items():
         lines.append(f"| {v} | {r['input']} | {r['call_ms_min']} / {r['call_ms_median']} | {r['infer_ms_min']} / "
                      f"{r['infer_ms_median']} | {1000 / r['call_ms_min']:.1f} | {r['recall_pct']} | "
-                     f"{r['precision_pct']} | {r['mean_box_iou']} | {r['mean_mask_iou']} | {r['min_mask_iou']} |")
+                     f"{r['precision_pct']} | {r['mean_box_iou']} | {r['mean_mask_iou']} | {r['min_mask_iou']} | "
+                     f"{r['annotated_recall']} |")
     return "\n".join(lines)
 
 
@@ -192,21 +225,26 @@ def main() -> int:
     from fruittrack.io import Sequence
 
     sim = simulated_session(f"bench_onnx_{args.sim_frames}", args.sim_frames)[0]
-    sets = {"simulated 640x480": (sim, [Sequence(sim).read_rgb(i) for i in range(args.sim_frames)]),
-            "orchard 1920x1080": (ORCHARD[0], [Sequence(p).read_rgb(0) for p in ORCHARD])}
+    sets = {"simulated 640x480": (sim, [Sequence(sim).read_rgb(i) for i in range(args.sim_frames)], None),
+            "orchard 1920x1080": (ORCHARD[0], [Sequence(p).read_rgb(0) for p in ORCHARD],
+                                  [annotated_boxes(p) for p in ORCHARD])}
     results, md = {}, []
     with tempfile.TemporaryDirectory() as tmp:
-        for name, (calib, frames) in sets.items():
+        for name, (calib, frames, gts) in sets.items():
             print(f"{name}: quantising on {calib}", flush=True)
             segs = build_variants(calib, Path(tmp), args.model)
             load0 = os.getloadavg()
-            res = measure(segs, frames, args.rounds)
+            res = measure(segs, frames, args.rounds, gts)
             load = (load0[0], os.getloadavg()[0])
             results[name] = {"results": res, "frames": len(frames), "load_average_1min": [round(x, 2) for x in load]}
             md.append(table(name, res, load))
             print(md[-1], flush=True)
     path = record("onnx_speedups", {"benchmark": "onnx_speedups", "rounds": args.rounds, "sets": results})
-    print(f"recorded in {path}")
+    md_path = path.with_suffix(".md")
+    cmd = f"benchmarks/bench_onnx_speedups.py --rounds {args.rounds} --sim-frames {args.sim_frames}"
+    md_path.write_text(f"## ONNX segmenter speed-ups against FP32 (`{cmd}`, {machine()['cpu']}, "
+                       f"{machine()['date']})\n\n" + "\n\n".join(md) + "\n")
+    print(f"recorded in {path} and {md_path}")
     return 0
 
 

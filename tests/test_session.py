@@ -118,3 +118,22 @@ def test_map_points_are_the_pose_sources_within_the_gate():
     kept = map_points(pts, cfg.dataset.image_stride, None, None, cfg, 0)
     np.testing.assert_array_equal(kept.points_base, [[0, 1, 2], [6, 7, 8]])
     assert list(kept.u) == [0, 2] and kept.in_gate.all()
+
+
+def test_map_outputs_do_not_depend_on_read_ahead_or_readers(sim_pair, tmp_path):
+    """Issue 19: frames decoded on several threads and masks written by the writer thread give the same bytes as
+    one thread (config.yaml records the settings and summary.json the timings: those two differ)."""
+    from fruittrack.config import load_config
+    from fruittrack.pipeline import run_map
+
+    outs = {}
+    for name, sets in (("serial", ["dataset.prefetch_frames=0"]),
+                       ("pool", ["dataset.prefetch_frames=3", "dataset.read_workers=3"])):
+        outs[name] = tmp_path / name
+        run_map(sim_pair[0], outs[name], load_config(None, ["dataset.max_frames=25", *sets]))
+    files = sorted(p.relative_to(outs["serial"]) for p in outs["serial"].rglob("*") if p.is_file())
+    assert len([f for f in files if f.parts[0] == "masks"]) == 25
+    assert files == sorted(p.relative_to(outs["pool"]) for p in outs["pool"].rglob("*") if p.is_file())
+    for f in files:
+        if f.name not in ("config.yaml", "summary.json"):
+            assert (outs["serial"] / f).read_bytes() == (outs["pool"] / f).read_bytes(), f

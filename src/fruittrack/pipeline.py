@@ -38,7 +38,6 @@ class RunResult:
     stage_ms: dict
     odometry_failures: int = 0
     extra: dict = field(default_factory=dict)
-    stage_cpu_ms: dict = field(default_factory=dict)  # CPU ms per frame per stage (benchmarks; not in summary.json)
 
     @property
     def fps(self) -> float:
@@ -109,8 +108,7 @@ def write_outputs(stage: Path, run: SessionRun, seq: Sequence, fruits: FruitTabl
         view = View.from_poses(run.poses @ seq.camera.T_base_from_cam)
         write_png(stage / "map.png", render_map(points, labels, view, colors))
     result = RunResult(out, len(seq), len(fruits), run.seconds, run.timer.ms_per_frame(len(seq)),
-                       run.odometry_failures, {**result_extra, "derived": resolve(cfg, run.gate_only)},
-                       run.timer.cpu_ms_per_frame(len(seq)))
+                       run.odometry_failures, {**result_extra, "derived": resolve(cfg, run.gate_only)})
     (stage / "summary.json").write_text(json.dumps(result.summary(), indent=2) + "\n")
     return result, products
 

@@ -33,36 +33,30 @@ Progress = Callable[[int, int], None] | None
 
 
 class StageTimer:
-    """Wall time per stage (``with timer("odometry"): ...``), summed over the frames, and the CPU time of the thread
-    that ran it (steadier than wall time on a shared machine)."""
+    """Wall time per stage (``with timer("odometry"): ...``), summed over the frames (from any thread)."""
 
     def __init__(self):
         self.total_s: dict[str, float] = defaultdict(float)
-        self.cpu_s: dict[str, float] = defaultdict(float)
         self._lock = threading.Lock()  # the reader and writer threads time their stages too
 
-    def add(self, stage: str, seconds: float, cpu_seconds: float = 0.0) -> None:
+    def add(self, stage: str, seconds: float) -> None:
         with self._lock:
             self.total_s[stage] += seconds
-            self.cpu_s[stage] += cpu_seconds
 
     def __call__(self, stage: str):
         timer = self
 
         class _T:
             def __enter__(self_inner):
-                self_inner.t0, self_inner.c0 = time.perf_counter(), time.thread_time()
+                self_inner.t0 = time.perf_counter()
 
             def __exit__(self_inner, *exc):
-                timer.add(stage, time.perf_counter() - self_inner.t0, time.thread_time() - self_inner.c0)
+                timer.add(stage, time.perf_counter() - self_inner.t0)
 
         return _T()
 
     def ms_per_frame(self, frames: int) -> dict:
         return {k: round(1000 * v / max(frames, 1), 3) for k, v in self.total_s.items()}
-
-    def cpu_ms_per_frame(self, frames: int) -> dict:
-        return {k: round(1000 * v / max(frames, 1), 3) for k, v in self.cpu_s.items()}
 
 
 @dataclass
