@@ -240,10 +240,10 @@ def quantize_cmd(model: Path, calib: Path, out: Path, overwrite: bool, cfg) -> N
     """Write an INT8 copy of the YOLO-seg ONNX MODEL (settings: section quantize; see docs/onnx.md)."""
     from .segmentation.onnx_yolo.quantize import quantize_sequence
 
-    if out.exists() and not overwrite:
-        raise click.UsageError(f"{out} exists; pass --overwrite to replace it")
     if out.is_dir():
         raise click.UsageError(f"{out} is a folder; expected the path of the .onnx file to write")
+    if out.exists() and not overwrite:
+        raise click.UsageError(f"{out} exists; pass --overwrite to replace it")
     check = click.get_current_context().meta.get("config_path")
     for what, p in (("MODEL", model), ("the --config file", check)):
         if p is not None and Path(p).resolve() == out.resolve():

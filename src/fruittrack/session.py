@@ -153,10 +153,16 @@ class BackgroundWriter:
         while len(self._pending) > self.limit:
             self._pending.popleft().result()
 
-    def close(self) -> None:
+    def close(self, raise_errors: bool = True) -> None:
+        """Wait for every write; ``raise_errors`` False (the caller is already failing): log them instead, so that
+        the first error is the one that reaches the user."""
         try:
             while self._pending:
-                self._pending.popleft().result()
+                fut = self._pending.popleft()
+                if raise_errors:
+                    fut.result()
+                elif fut.exception() is not None:
+                    log.debug("write after an earlier error failed too: %s", fut.exception())
         finally:
             if self._pool is not None:
                 self._pool.shutdown(wait=True, cancel_futures=True)
@@ -382,6 +388,7 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker: Tracker, p
     frames = prefetched((lambda i: segment(read(i))) if parallel else read, n, d.prefetch_frames, timer,
                         read_workers(d.read_workers), None if parallel else segment)
     writer = BackgroundWriter(d.prefetch_frames)
+    done = False
     try:
         for i, (frame, det) in enumerate(frames):
             with timer("points"):
@@ -407,8 +414,9 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker: Tracker, p
             frame_ids.append(np.unique(ids))
             if progress:
                 progress(i + 1, n)
+        done = True
     finally:
         frames.close()
-        writer.close()
+        writer.close(raise_errors=done)
     return SessionRun(np.array(T_all).reshape(-1, 4, 4), vmap, frame_ids, timer, poses.failures,
                       time.perf_counter() - t_start, poses.far_points(), dict(poses.log), poses.gate_only)
