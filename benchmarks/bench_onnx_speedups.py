@@ -47,15 +47,16 @@ SESSIONS = {  # on the FP32 model: onnxruntime's options (the segmenter's own: a
     "fp32 1 thread": {"threads": 1},
     "fp32 spinning": {"spin": "1"},
     "fp32 io binding": {"io_binding": True},
+    "fp32 parallel, 2 inter-op": {"parallel": True},
 }
 
 
-def session(path: Path, level: str = "ORT_ENABLE_ALL", threads: int = 2, spin: str = "0"):
+def session(path: Path, level: str = "ORT_ENABLE_ALL", threads: int = 2, spin: str = "0", parallel: bool = False):
     import onnxruntime as ort
 
     so = ort.SessionOptions()
-    so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.intra_op_num_threads, so.inter_op_num_threads = threads, 2 if parallel else 1
+    so.execution_mode = ort.ExecutionMode.ORT_PARALLEL if parallel else ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = getattr(ort.GraphOptimizationLevel, level)
     so.log_severity_level = 3
     so.add_session_config_entry("session.intra_op.allow_spinning", spin)
