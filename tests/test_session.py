@@ -137,3 +137,20 @@ def test_map_outputs_do_not_depend_on_read_ahead_or_readers(sim_pair, tmp_path):
     for f in files:
         if f.name not in ("config.yaml", "summary.json"):
             assert (outs["serial"] / f).read_bytes() == (outs["pool"] / f).read_bytes(), f
+
+
+def test_map_reports_a_broken_frame_read_by_the_pool(sim_pair, tmp_path):
+    """A truncated mask PNG decoded on a reader thread is the error the user sees, naming the file, and no output
+    folder is left behind."""
+    import shutil
+
+    from fruittrack.config import load_config
+    from fruittrack.pipeline import run_map
+
+    seq = tmp_path / "seq"
+    shutil.copytree(sim_pair[0], seq)
+    bad = sorted((seq / "instances_masks").glob("*.png"))[5]
+    bad.write_bytes(bad.read_bytes()[:200])
+    with pytest.raises(InputError, match=bad.name):
+        run_map(seq, tmp_path / "out", load_config(None, ["dataset.max_frames=10", "dataset.prefetch_frames=4"]))
+    assert not (tmp_path / "out").exists()
