@@ -24,7 +24,7 @@ def test_prefetched_keeps_order_propagates_errors_and_stops_early():
         return i * i
 
     assert list(prefetched(load, 6, 2)) == list(prefetched(load, 6, 0)) == [i * i for i in range(6)]
-    assert any(t.startswith("fruittrack-prefetch") for t in threads)
+    assert any(t.startswith("fruittrack-read") for t in threads)
 
     def failing(i):
         if i == 3:
@@ -39,6 +39,49 @@ def test_prefetched_keeps_order_propagates_errors_and_stops_early():
     stream = prefetched(load, 1000, 2)
     assert next(stream) == 0
     stream.close()  # shuts the worker down
+
+
+def test_prefetched_with_a_read_pool_keeps_order_and_runs_then_in_order_on_one_thread():
+    """Several readers finish out of order (the later items are quicker); the ordered step still sees 0, 1, 2..."""
+    import threading
+    import time
+
+    from fruittrack.session import prefetched
+
+    def load(i):
+        time.sleep(0.002 * (8 - i))
+        return i
+
+    seen, threads = [], set()
+
+    def then(i):
+        seen.append(i)
+        threads.add(threading.current_thread().name)
+        return -i
+
+    assert list(prefetched(load, 8, 4, workers=3, then=then)) == [-i for i in range(8)]
+    assert seen == list(range(8)) and len(threads) == 1 and threads.pop().startswith("fruittrack-segment")
+    assert list(prefetched(load, 8, 0, then=then)) == [-i for i in range(8)]
+
+
+def test_background_writer_writes_everything_and_raises_the_first_error(tmp_path):
+    from fruittrack.errors import OutputError
+    from fruittrack.session import BackgroundWriter
+
+    for limit in (0, 2):
+        w = BackgroundWriter(limit)
+        for k in range(5):
+            w.submit((tmp_path / f"{limit}_{k}.txt").write_text, str(k))
+        w.close()
+        assert [(tmp_path / f"{limit}_{k}.txt").read_text() for k in range(5)] == [str(k) for k in range(5)]
+
+    def fail():
+        raise OutputError("masks/000001.png: disk full")
+
+    w = BackgroundWriter(2)
+    w.submit(fail)
+    with pytest.raises(OutputError, match="disk full"):
+        w.close()
 
 
 def test_icp_input_is_what_resolve_records():
@@ -75,3 +118,39 @@ def test_map_points_are_the_pose_sources_within_the_gate():
     kept = map_points(pts, cfg.dataset.image_stride, None, None, cfg, 0)
     np.testing.assert_array_equal(kept.points_base, [[0, 1, 2], [6, 7, 8]])
     assert list(kept.u) == [0, 2] and kept.in_gate.all()
+
+
+def test_map_outputs_do_not_depend_on_read_ahead_or_readers(sim_pair, tmp_path):
+    """Issue 19: frames decoded on several threads and masks written by the writer thread give the same bytes as
+    one thread (config.yaml records the settings and summary.json the timings: those two differ)."""
+    from fruittrack.config import load_config
+    from fruittrack.pipeline import run_map
+
+    outs = {}
+    for name, sets in (("serial", ["dataset.prefetch_frames=0"]),
+                       ("pool", ["dataset.prefetch_frames=3", "dataset.read_workers=3"])):
+        outs[name] = tmp_path / name
+        run_map(sim_pair[0], outs[name], load_config(None, ["dataset.max_frames=25", *sets]))
+    files = sorted(p.relative_to(outs["serial"]) for p in outs["serial"].rglob("*") if p.is_file())
+    assert len([f for f in files if f.parts[0] == "masks"]) == 25
+    assert files == sorted(p.relative_to(outs["pool"]) for p in outs["pool"].rglob("*") if p.is_file())
+    for f in files:
+        if f.name not in ("config.yaml", "summary.json"):
+            assert (outs["serial"] / f).read_bytes() == (outs["pool"] / f).read_bytes(), f
+
+
+def test_map_reports_a_broken_frame_read_by_the_pool(sim_pair, tmp_path):
+    """A truncated mask PNG decoded on a reader thread is the error the user sees, naming the file, and no output
+    folder is left behind."""
+    import shutil
+
+    from fruittrack.config import load_config
+    from fruittrack.pipeline import run_map
+
+    seq = tmp_path / "seq"
+    shutil.copytree(sim_pair[0], seq)
+    bad = sorted((seq / "instances_masks").glob("*.png"))[5]
+    bad.write_bytes(bad.read_bytes()[:200])
+    with pytest.raises(InputError, match=bad.name):
+        run_map(seq, tmp_path / "out", load_config(None, ["dataset.max_frames=10", "dataset.prefetch_frames=4"]))
+    assert not (tmp_path / "out").exists()
