@@ -158,12 +158,7 @@ BALLS = {18: 0.060, 19: 0.120}  # labels.yaml: reference spheres (tennis balls),
 
 
 @needs_shared(ORCHARD)
-@pytest.mark.parametrize("hour", [
-    "t121804",
-    pytest.param("t123505", marks=pytest.mark.xfail(
-        strict=True, reason="the 60 mm ball's time-of-flight surface is more curved than the ball (a 47-49 mm "
-                            "sphere fits it at any pixel density) and its 13-point cap passes the fit's checks")),
-])
+@pytest.mark.parametrize("hour", ["t121804", "t123505"])
 def test_real_orchard_reference_balls_within_10_percent(hour, tmp_path):
     """The two tennis balls of the real orchard frame (one frame: a static vehicle, so one view per fruit), GT
     masks, the fruit gate widened to the trees' 1-2 m: both diameters within 10 %."""

@@ -16,6 +16,8 @@ sphere fitted to that cap, in three steps:
    Gauss-Newton covariance (``s^2 (J^T W J)^-1``) must be a small fraction of the radius. A cap that is too flat or
    too small for its noise fails this and is flagged instead of reported.
 
+Where the fit is ``ok`` and the silhouette estimate is larger, the two are averaged (:func:`combined_diameter_m`).
+
 Quality flags: ``ok`` (the fit is used), ``partial`` (points enough but the cap does not constrain the sphere, or
 its centre is in front of the surface), ``few_points`` (fewer points than a fit needs). Where the fit is not
 ``ok`` the caller keeps the silhouette estimate (:mod:`fruittrack.instances` rule 4).
@@ -24,9 +26,11 @@ Known limits (benchmarks/results/fruit_size.md): the simulated fruits are lobed,
 truth is the mean of their bounding-box extents, and a sphere fitted to their visible side is within a few per cent
 of it; on the real Azure Kinect frames of ``../shared/data/grap_orchard`` the time-of-flight surface of the
 reference tennis balls is more curved than the balls (a sphere fitted to every pixel of the 60 mm ball gives
-47-49 mm, of the 120 mm ball 107-109 mm), so a fit accepted there is 7-22 % small. Requiring the sphere to fill the
-masks' outlines corrects the balls but not the peppers (their outline is not a circle): tried, it put the simulated
-median error from 4 % to 17 %, so it is not used.
+47-49 mm, of the 120 mm ball 107-109 mm), so a fit alone is 7-22 % small there; raised halfway towards the larger
+silhouette (:func:`combined_diameter_m`) both balls are within 9 % on both frames, at the cost of the simulated
+median error going from 4.4 to 5.7 % (p90 10.1 -> 11.3 %). Requiring the sphere to fill the masks' outlines also
+corrects the balls but not the peppers (their outline is not a circle): tried, it put the simulated median error
+from 4 % to 17 %, so it is not used.
 
 Hue: the circular mean (Mardia & Jupp 2000, Sec. 2.2.1) of the per-point hue on the ripening scale of
 :func:`hue_deg_of_rgb` (green 120, yellow 60, red 0, purplish reds below 0): a plain mean of angles fails across
@@ -166,7 +170,21 @@ def measure_fruit(points: np.ndarray, view_centers: np.ndarray, fallback_diamete
     ok = fit.radius_std_m <= max_radius_rel_std * fit.radius_m and center_behind_surface(fit, p, view_centers)
     if not ok:
         return FruitSize(float(fallback_diameter_m), QUALITY_PARTIAL, fit)
-    return FruitSize(2.0 * fit.radius_m, QUALITY_OK, fit)
+    return FruitSize(combined_diameter_m(2.0 * fit.radius_m, fallback_diameter_m), QUALITY_OK, fit)
+
+
+def combined_diameter_m(fit_diameter_m: float, silhouette_diameter_m: float) -> float:
+    """The sphere fit's diameter, raised halfway towards the silhouette estimate when that is the larger.
+
+    The two err for different reasons. Occlusion only ever shrinks a silhouette, so a smaller silhouette says
+    nothing against the fit. A larger one is evidence that the depth surface itself is too curved: time-of-flight
+    depth on a small cap (the 60 mm reference ball of the real orchard frames fits a 47-49 mm sphere at any pixel
+    density; benchmarks/results/fruit_size_orchard.md). Then the mean of the two independent estimates is taken.
+    """
+    sil = float(silhouette_diameter_m)
+    if not np.isfinite(sil) or sil <= fit_diameter_m:
+        return float(fit_diameter_m)
+    return 0.5 * (float(fit_diameter_m) + sil)
 
 
 def sphere_volume_m3(diameter_m: np.ndarray | float) -> np.ndarray:
