@@ -12,8 +12,8 @@ from fruittrack.counting.database import (FruitDatabase, confirmed_runs, finish,
                                           passes_from_positions)
 from fruittrack.counting.density import (colormap, density_grid, grid_to_csv, grid_to_geojson, heatmap_layout,
                                          local_to_lonlat, read_density_csv, render_heatmap)
-from fruittrack.counting.frustum import (HOW_BOX, HOW_CENTER, HOW_GATED, HOW_NONE, HOW_SMALL, central_box,
-                                         localise_boxes, project_points)
+from fruittrack.counting.frustum import (HOW_BOX, HOW_CENTER, HOW_GATED, HOW_NONE, HOW_SIZE, HOW_SMALL, central_box,
+                                         farthest_surface, localise_boxes, project_points, size_depth_range)
 from fruittrack.errors import InputError
 
 K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
@@ -82,6 +82,53 @@ def test_frustum_fallbacks_whole_box_none_gate_and_size():
     small = localise_boxes(pc, uv, box[None], K, np.eye(4), W, H, spacing_m=0.004, depth_min_m=0.3,
                            depth_max_m=1.0, min_diameter_m=0.2)
     assert small.how[0] == HOW_SMALL
+
+
+def _leaf_in_front_scene(leaf_z: float):
+    """A fruit (r 4 cm, centre 0.6 m) whose central pixels are hidden by a leaf at ``leaf_z``, before a wall."""
+    fruit, r = np.array([0.02, -0.01, 0.6]), 0.04
+    g = np.linspace(-0.03, 0.03, 11) * leaf_z  # hides the box's central 10 % (+-0.011 m at 0.5 m)
+    leaf = np.stack([*(a.ravel() for a in np.meshgrid(g, g)), np.full(g.size ** 2, leaf_z)], 1) + \
+        [*(fruit[:2] * leaf_z / fruit[2]), 0]  # on the ray to the fruit's centre
+    pts = np.concatenate([_sphere(fruit, r), leaf, _plane(1.5, 1.0, 0.01)])
+    pc, uv, _ = project_points(pts, np.eye(4), K, W, H)
+    return fruit, r, pc, uv
+
+
+@pytest.mark.parametrize("leaf_z", [0.30, 0.50])
+def test_size_bound_localises_the_fruit_behind_a_leaf_not_the_leaf(leaf_z):
+    fruit, r, pc, uv = _leaf_in_front_scene(leaf_z)
+    box = _box_of(fruit, r)[None]
+    kw = dict(spacing_m=0.004, depth_min_m=0.25, depth_max_m=1.0)
+    old = localise_boxes(pc, uv, box, K, np.eye(4), W, H, **kw)
+    assert old.depth_m[0] == pytest.approx(leaf_z, abs=0.01)  # Lee et al.'s central 10 %: the leaf
+    new = localise_boxes(pc, uv, box, K, np.eye(4), W, H, fruit_diameter_range_m=(0.06, 0.10), **kw)
+    assert new.how[0] == HOW_BOX  # nothing of the fruit in the centre: its front on the box centre's ray
+    # within a quarter of the smallest fruit (the gate is 0.9 of it); the ring's front lies a few mm behind the cap's
+    np.testing.assert_allclose(new.positions_world[0], fruit, atol=0.015)
+    assert new.diameters_m[0] == pytest.approx(2 * r, rel=0.15)
+
+
+def test_size_depth_range_holds_the_fruit_and_refuses_a_box_with_no_point_there():
+    f = K[0, 0]
+    for d, z in ((0.06, 0.5), (0.10, 0.5), (0.08, 0.9)):
+        box = _box_of(np.array([0.0, 0.0, z + d / 2]), d / 2)
+        lo, hi = size_depth_range(box, f, (0.06, 0.10))
+        assert lo <= z <= hi
+        assert size_depth_range(box, f, (0.06, 0.10), border=True)[0] == 0.0
+    # a 60 mm fruit's box with only a wall 1 m behind it in the map: no point at a depth its size allows
+    box = _box_of(np.array([0.0, 0.0, 0.53]), 0.03)
+    pc, uv, _ = project_points(_plane(1.5, 1.0, 0.01), np.eye(4), K, W, H)
+    loc = localise_boxes(pc, uv, box[None], K, np.eye(4), W, H, spacing_m=0.01, depth_max_m=2.0,
+                         fruit_diameter_range_m=(0.06, 0.10))
+    assert loc.how[0] == HOW_SIZE and np.isnan(loc.positions_world[0]).all()
+
+
+def test_farthest_surface_needs_a_share_of_the_points():
+    leaf, fruit = np.full(6, 0.50), np.linspace(0.60, 0.62, 5)
+    assert farthest_surface(np.concatenate([leaf, fruit]), 0.015).tolist() == [False] * 6 + [True] * 5
+    leak = np.array([0.9])  # one point seen through a gap in the splats: not a surface
+    assert farthest_surface(np.concatenate([fruit, leak]), 0.015).tolist() == [True] * 5 + [False]
 
 
 def test_database_cma_gate_and_one_to_one():

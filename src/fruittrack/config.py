@@ -530,8 +530,11 @@ class CountingConfig:
     (0.9 x 0.06 m = 0.054 m for the simulated sweet peppers; 0.9 x 0.083 m = 0.075 m for Lee et al.'s pears).
     """
 
-    # Smallest diameter of the counted fruit (metres): sets the default gate and the frustum's depth band.
+    # Diameter range of the counted fruit (metres; the simulated sweet peppers: 0.06-0.10, Lee et al.'s pears
+    # 0.083-0.095). The smallest sets the default gate and the frustum's depth band; with the largest it bounds
+    # the depth at which input B takes a box's map points (see bound_depth_by_size).
     fruit_min_diameter_m: float = 0.06
+    fruit_max_diameter_m: float = 0.10
     gate_fraction_of_diameter: float = 0.9
     # None: gate_fraction_of_diameter * fruit_min_diameter_m. Lee et al.: 0.075 m.
     gate_m: Optional[float] = None
@@ -575,6 +578,11 @@ class CountingConfig:
     # A box (not cut by the image border) whose size at the found depth means a fruit smaller than this fraction of
     # fruit_min_diameter_m is refused: a fruit further back seen through a gap, localised on the leaves in front.
     min_size_fraction_of_diameter: float = 0.5
+    # Input B: keep only the box's map points at a depth where a fruit of fruit_min/max_diameter_m would span the
+    # box's pixels (z ~ f D / w), and of those the farthest surface: a leaf in front of a partly hidden fruit is
+    # nearer than the fruit, so it is refused instead of becoming an instance of its own. false: the median of
+    # the box's central points (session 6).
+    bound_depth_by_size: bool = True
     # surface: the centroid of those points (Lee et al.); center: moved one estimated radius further along the
     # viewing ray, so views from both sides of a row agree (the RGB-D path's tracking.centroid does the same).
     position: Literal["surface", "center"] = "center"

@@ -333,6 +333,8 @@ def pass_offsets(positions: np.ndarray, candidates: np.ndarray, owner: np.ndarra
                 # them on drifted simulated drives, 0.2-0.4 for chance or localisation scatter); a shift within
                 # the gate is left to the association, which absorbs it anyway
                 voters = len(np.unique(who))
+                log.info("pass %d: %d of %d voting fruits agree on a shift of %.3f m", p, agree[best], voters,
+                         float(np.linalg.norm(step)))
                 if agree[best] >= max(min_support, 0.5 * voters) and np.linalg.norm(step) > tolerance_m:
                     offsets[p] = offsets[p] + step
                     support[p] = agree[best]

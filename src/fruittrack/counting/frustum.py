@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-HOW_CENTER, HOW_BOX, HOW_NONE, HOW_GATED, HOW_SMALL = 0, 1, -1, -2, -3
+HOW_CENTER, HOW_BOX, HOW_NONE, HOW_GATED, HOW_SMALL, HOW_SIZE = 0, 1, -1, -2, -3, -4
 
 
 @dataclass
@@ -103,11 +103,109 @@ def zbuffer(points_cam: np.ndarray, uv: np.ndarray, f_px: float, spacing_m: floa
     return out.reshape(hs, ws)
 
 
+def size_depth_range(box_xyxy: np.ndarray, f_px: float, diameter_range_m: tuple[float, float],
+                     border: bool = False) -> tuple[float, float]:
+    """Depths ``(z_lo, z_hi)`` at which the map points of a box can lie on a fruit of a diameter in
+    ``diameter_range_m``: a sphere of diameter D whose silhouette spans s pixels has its front at
+    z = D (f - s/2) / s (the inverse of the size estimate in the module doc).
+
+    s is the box's longer side (a partly hidden fruit's box is cut on one side more often than on both), one
+    pixel more for the near bound (box quantisation); the far bound adds the radius of the largest fruit (the
+    points of the whole box reach back to the fruit's limb). A box cut by the image border has no near bound:
+    its size says nothing of the fruit's. A leaf in front of a fruit lies nearer than the near bound once it is
+    more than (D_max / D_min - 1) x the depth in front; the rest is told apart by :func:`farthest_surface_depth`."""
+    x1, y1, x2, y2 = np.asarray(box_xyxy, np.float64)
+    s = max(x2 - x1, y2 - y1, 1.0)
+    d_min, d_max = diameter_range_m
+    z_lo = 0.0 if border else d_min * (f_px - (s + 1) / 2) / (s + 1)
+    z_hi = d_max * (f_px - s / 2) / s + d_max / 2
+    return z_lo, z_hi
+
+
+def farthest_surface(depths_m: np.ndarray, gap_m: float, min_share: float = 0.25) -> np.ndarray:
+    """(N,) bool: the points of the farthest surface among a box's visible points ``depths_m (N,)``: the depths
+    split where consecutive ones are more than ``gap_m`` apart, and the farthest group holding at least
+    ``min_share`` of the points (and two, when there are two) wins.
+
+    Why the farthest: what hides part of a fruit lies in front of it (a leaf, a stem), and behind the fruit's
+    centre nothing is visible, so among the surfaces at a depth the box's size allows the fruit is the last one.
+    The share keeps a few points seen through a gap between the splats of the front surface from winning."""
+    z = np.asarray(depths_m, np.float64)
+    order = np.argsort(z, kind="stable")
+    zs = z[order]
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(zs) > gap_m) + 1, [len(zs)]])
+    need = max(min_share * len(z), min(2, len(z)))
+    out = np.zeros(len(z), bool)
+    for a, b in zip(starts[-2::-1], starts[:0:-1]):  # groups from the farthest
+        if b - a >= need:
+            out[order[a:b]] = True
+            return out
+    out[:] = True  # no group holds the share: scattered points, all of them
+    return out
+
+
+def _central_points(zb: np.ndarray, pc_all: np.ndarray, box: np.ndarray, scale: float,
+                    center_area_fraction: float) -> tuple[int, np.ndarray | None]:
+    """Lee et al.'s rule: the visible points of the box's central part, else of the whole box."""
+    for how, region in ((HOW_CENTER, central_box(box, center_area_fraction)), (HOW_BOX, box)):
+        ids = _visible_in(zb, region, scale)
+        if len(ids):
+            return how, pc_all[ids]
+    return HOW_NONE, None
+
+
+def _points_by_size(zb: np.ndarray, pc_all: np.ndarray, box: np.ndarray, K: np.ndarray, scale: float,
+                    center_area_fraction: float, z_range_m: tuple[float, float], gap_m: float) -> tuple[int, np.ndarray | None]:
+    """The fruit's visible surface in a box, bounded by the depths its size allows (:func:`size_depth_range`).
+
+    Of the points the camera sees in the box's inscribed ellipse (a round fruit fills it: the fruit and what
+    hides it, not what lies beside it) at an allowed depth, the fruit is the farthest surface
+    (:func:`farthest_surface`); its points in the central part (Lee et al.'s 10 %) give the position. When a leaf
+    hides the whole central part, the front of the visible surface does (its first decile of depth, about the
+    fruit's front, on the ray through the box centre)."""
+    ids = _visible_in(zb, box, scale, ellipse=True)
+    if not len(ids):
+        return HOW_NONE, None
+    pc = pc_all[ids]
+    pc = pc[(pc[:, 2] >= z_range_m[0]) & (pc[:, 2] <= z_range_m[1])]
+    if not len(pc):
+        return HOW_SIZE, None
+    pc = pc[farthest_surface(pc[:, 2], gap_m)]
+    lo, hi = float(pc[:, 2].min()), float(pc[:, 2].max())
+    central = pc_all[_visible_in(zb, central_box(box, center_area_fraction), scale)]
+    central = central[(central[:, 2] >= lo) & (central[:, 2] <= hi)]
+    if len(central):
+        return HOW_CENTER, central
+    # the fruit's front on the ray through the box centre (the visible ring is as lopsided as the leaf)
+    z = float(np.quantile(pc[:, 2], 0.1))
+    ray = np.linalg.solve(K, [0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3]), 1.0])
+    return HOW_BOX, (ray * z / ray[2])[None]
+
+
+def _visible_in(zb: np.ndarray, region: np.ndarray, scale: float, ellipse: bool = False) -> np.ndarray:
+    """Unique indices of the points the z-buffer ``zb`` (at ``scale``) shows in ``region`` xyxy (or in its
+    inscribed ellipse)."""
+    hs, ws = zb.shape
+    u0 = int(np.clip(np.floor(region[0] * scale), 0, ws - 1))
+    v0 = int(np.clip(np.floor(region[1] * scale), 0, hs - 1))
+    u1 = int(np.clip(np.ceil(region[2] * scale), u0 + 1, ws))
+    v1 = int(np.clip(np.ceil(region[3] * scale), v0 + 1, hs))
+    ids = zb[v0:v1, u0:u1]
+    if ellipse:
+        cu, cv = 0.5 * (region[0] + region[2]) * scale, 0.5 * (region[1] + region[3]) * scale
+        au, av = max(0.5 * (region[2] - region[0]) * scale, 0.5), max(0.5 * (region[3] - region[1]) * scale, 0.5)
+        uu, vv = np.meshgrid(np.arange(u0, u1) + 0.5, np.arange(v0, v1) + 0.5)
+        ids = ids[((uu - cu) / au) ** 2 + ((vv - cv) / av) ** 2 <= 1.0]
+    ids = ids.ravel()
+    return np.unique(ids[ids >= 0])
+
+
 def localise_boxes(points_cam: np.ndarray, uv: np.ndarray, boxes_xyxy: np.ndarray, K: np.ndarray,
                    T_world_from_cam: np.ndarray, width: int, height: int, spacing_m: float = 0.01,
                    center_area_fraction: float = 0.1, depth_band_fraction: float = 0.5, position: str = "center",
                    depth_min_m: float = 0.0, depth_max_m: float = np.inf, min_depth_m: float = 0.4,
-                   min_diameter_m: float = 0.0) -> Localised:
+                   min_diameter_m: float = 0.0,
+                   fruit_diameter_range_m: tuple[float, float] | None = None) -> Localised:
     """Positions of the boxes ``(K,4) xyxy`` of one image from the projected map points (see the module doc).
 
     Visibility: the points are splatted into a z-buffer (:func:`zbuffer`) at a resolution where a point at
@@ -134,24 +232,18 @@ def localise_boxes(points_cam: np.ndarray, uv: np.ndarray, boxes_xyxy: np.ndarra
     pc_all, uv_s = points_cam[sub], uv[sub]
     scale = float(np.clip(4.0 * max(min_depth_m, 0.05) / max(spacing_m * f, 1e-9), 0.05, 1.0))
     zb = zbuffer(pc_all, uv_s, f, spacing_m, scale, width, height)
-    hs, ws = zb.shape
     for k, box in enumerate(boxes):
-        how, sel = HOW_NONE, None
-        for h, region in ((HOW_CENTER, central_box(box, center_area_fraction)), (HOW_BOX, box)):
-            u0 = int(np.clip(np.floor(region[0] * scale), 0, ws - 1))
-            v0 = int(np.clip(np.floor(region[1] * scale), 0, hs - 1))
-            u1 = int(np.clip(np.ceil(region[2] * scale), u0 + 1, ws))
-            v1 = int(np.clip(np.ceil(region[3] * scale), v0 + 1, hs))
-            ids = zb[v0:v1, u0:u1].ravel()
-            ids = np.unique(ids[ids >= 0])
-            if len(ids):
-                how, sel = h, ids
-                break
-        if sel is None:
+        border = box[0] <= 2 or box[1] <= 2 or box[2] >= width - 2 or box[3] >= height - 2
+        if fruit_diameter_range_m is None:
+            how, pc = _central_points(zb, pc_all, box, scale, center_area_fraction)
+        else:
+            how, pc = _points_by_size(zb, pc_all, box, K, scale, center_area_fraction, z_range_m=size_depth_range(
+                box, f, fruit_diameter_range_m, border), gap_m=max(1.5 * spacing_m, 0.25 * fruit_diameter_range_m[0]))
+        out.how[k] = how
+        if pc is None:
             continue
-        pc = pc_all[sel]
-        z_med = float(np.median(pc[:, 2]))
         side = float(np.sqrt(max(box[2] - box[0], 0.0) * max(box[3] - box[1], 0.0)))
+        z_med = float(np.median(pc[:, 2]))
         diam = side * z_med / max(f - side / 2, 1.0)
         dz = np.abs(pc[:, 2] - z_med)
         keep = pc[dz <= max(depth_band_fraction * diam, 1.5 * spacing_m)]
@@ -164,7 +256,6 @@ def localise_boxes(points_cam: np.ndarray, uv: np.ndarray, boxes_xyxy: np.ndarra
         if not (depth_min_m < c[2] < depth_max_m):
             out.how[k] = HOW_GATED
             continue
-        border = box[0] <= 2 or box[1] <= 2 or box[2] >= width - 2 or box[3] >= height - 2
         if diam < min_diameter_m and not border:
             out.how[k] = HOW_SMALL
             continue

@@ -80,6 +80,9 @@ def check_config(cfg: Config) -> None:
         raise ConfigError(f"counting.cell_size_m: expected a positive number, got {c.cell_size_m}")
     if c.up_axis not in (0, 1, 2):
         raise ConfigError(f"counting.up_axis: expected 0, 1 or 2, got {c.up_axis}")
+    if not 0 < c.fruit_min_diameter_m <= c.fruit_max_diameter_m:
+        raise ConfigError(f"counting.fruit_min_diameter_m: expected positive and at most "
+                          f"counting.fruit_max_diameter_m ({c.fruit_max_diameter_m}), got {c.fruit_min_diameter_m}")
     if c.max_drift_m < 0:
         raise ConfigError(f"counting.max_drift_m: expected >= 0, got {c.max_drift_m}")
 
@@ -311,7 +314,7 @@ def _run_lidar(inp: LidarInputs, out: Path, cfg: Config, overwrite: bool, progre
     """Input B: per image, the boxes (a box file, or the segmenter on the image) are localised in the map
     (:func:`.frustum.localise_boxes`) and fed to the fruit database; then confirmation, merge, outputs."""
     from ..io import Frame, atomic_output_dir, read_rgb
-    from .frustum import HOW_BOX, HOW_CENTER, HOW_GATED, HOW_NONE, HOW_SMALL
+    from .frustum import HOW_BOX, HOW_CENTER, HOW_GATED, HOW_NONE, HOW_SIZE, HOW_SMALL
 
     c = cfg.counting
     t0 = time.perf_counter()
@@ -323,7 +326,7 @@ def _run_lidar(inp: LidarInputs, out: Path, cfg: Config, overwrite: bool, progre
         segmenter = make_segmenter(cfg.segmentation, _FolderShim(inp.masks_dir))
     index = _GroundIndex(data.points, c.up_axis, cell_m=0.5)
     tracker = _DatabaseTracker(FruitDatabase(c.resolved_gate_m()), data.passes, c.scope == "per_pass")
-    hows = {HOW_CENTER: 0, HOW_BOX: 0, HOW_NONE: 0, HOW_GATED: 0, HOW_SMALL: 0}
+    hows = {HOW_CENTER: 0, HOW_BOX: 0, HOW_NONE: 0, HOW_GATED: 0, HOW_SMALL: 0, HOW_SIZE: 0}
     n_boxes = 0
     with atomic_output_dir(out, overwrite) as stage:
         for i, stem in enumerate(data.stems):
@@ -356,7 +359,7 @@ def _run_lidar(inp: LidarInputs, out: Path, cfg: Config, overwrite: bool, progre
         extra = {"input": "lidar", "images": len(data.stems), "images_without_pose": skipped, "boxes": n_boxes,
                  "boxes_localised_center": hows[HOW_CENTER], "boxes_localised_whole_box": hows[HOW_BOX],
                  "boxes_unlocalised": hows[HOW_NONE], "boxes_outside_depth_gate": hows[HOW_GATED],
-                 "boxes_too_small": hows[HOW_SMALL],
+                 "boxes_too_small": hows[HOW_SMALL], "boxes_without_points_at_size_depth": hows[HOW_SIZE],
                  "map_points": int(len(data.points)), "map_spacing_m": round(float(data.spacing_m), 5),
                  "position": c.position,
                  "boxes_source": str(inp.boxes_path) if inp.boxes_path is not None else cfg.segmentation.method}
@@ -375,4 +378,5 @@ def _localise(data: _LidarData, index: "_GroundIndex", i: int, boxes_xyxy: np.nd
     return localise_boxes(pc, uv, boxes_xyxy, data.cam.K, T_world_cam, data.cam.width, data.cam.height,
                           data.spacing_m, c.center_area_fraction, c.depth_band_fraction_of_diameter, c.position,
                           d.depth_min_m, d.depth_max_m, d.depth_min_m,
-                          c.min_size_fraction_of_diameter * c.fruit_min_diameter_m)
+                          c.min_size_fraction_of_diameter * c.fruit_min_diameter_m,
+                          (c.fruit_min_diameter_m, c.fruit_max_diameter_m) if c.bound_depth_by_size else None)
