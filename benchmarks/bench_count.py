@@ -194,6 +194,12 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="fewer cases (no GT-mask drift runs)")
     ap.add_argument("--simulate-only", action="store_true")
+    ap.add_argument("--inputs", default="rgbd,lidar", help="comma-separated: rgbd, lidar")
+    ap.add_argument("--methods", default="count,per_pass,no_merge,lee_rule,map", help="comma-separated")
+    ap.add_argument("--set", action="append", default=[], dest="extra_sets",
+                    help="a config override for every case (section.key=value); the runs go to runs-<tag>/")
+    ap.add_argument("--tag", default="", help="names the runs folder of --set variants")
+    ap.add_argument("--results", default="count", help="results/<name>.md and .json")
     ap.add_argument("--collect", action="store_true",
                     help="only tabulate the runs already finished under benchmarks/work/count/runs")
     a = ap.parse_args()
@@ -201,26 +207,31 @@ def main() -> None:
     t0 = time.perf_counter()
     with ThreadPoolExecutor(a.jobs) as pool:
         base = dict(zip(DRIVES, pool.map(lambda d: simulate(d, 0.0, a.row_length, True), DRIVES)))
-    lidar10 = WORK / "count" / f"passes3_L{a.row_length:g}_d10"
     if a.simulate_only:
-        simulate("passes3", 0.10, a.row_length, True)
+        for d in DRIVES:
+            simulate(d, 0.10, a.row_length, True)
         return
     drive_dirs = {}
     for d in DRIVES:
         for drift in DRIFTS:
             drive_dirs[(d, drift)] = base[d] if drift == 0 else drifted_copy(base[d], drift)
-    lidar_dirs = {(d, 0.0): base[d] for d in DRIVES}
-    lidar_dirs[("passes3", 0.10)] = lidar10
+    lidar_dirs = {(d, drift): base[d] if drift == 0 else WORK / "count" / f"{d}_L{a.row_length:g}_d10"
+                  for d in DRIVES for drift in (0.0, 0.10)}
     todo = sorted(cases(drive_dirs, lidar_dirs, a.quick), key=priority)
+    todo = [dict(c, sets=c["sets"] + a.extra_sets,
+                 out=c["out"].replace("/runs/", f"/runs-{a.tag}/") if a.tag else c["out"]) for c in todo
+            if c["input"] in a.inputs.split(",") and c["method"] in a.methods.split(",")]
     if a.collect:
         done = [c for c in todo if (Path(c["out"]) / "eval_count" / "metrics.json").is_file()]
         rows = [run_case(c) for c in done]
         write_results(a, base, rows, t0, partial=len(done) < len(todo))
         return
+    lidar10 = {str(p) for (d, drift), p in lidar_dirs.items() if drift > 0}
     with ThreadPoolExecutor(a.jobs) as pool:
-        first = pool.map(run_case, [c for c in todo if Path(c["seq"]) != lidar10])
-        simulate("passes3", 0.10, a.row_length, True)  # meanwhile (or wait for another process doing it)
-        rows = list(first) + list(pool.map(run_case, [c for c in todo if Path(c["seq"]) == lidar10]))
+        first = pool.map(run_case, [c for c in todo if c["seq"] not in lidar10])
+        for d in DRIVES:  # meanwhile (or wait for another process doing it)
+            simulate(d, 0.10, a.row_length, True)
+        rows = list(first) + list(pool.map(run_case, [c for c in todo if c["seq"] in lidar10]))
     write_results(a, base, rows, t0)
 
 
@@ -229,7 +240,8 @@ def write_results(a, base: dict, rows: list, t0: float, partial: bool = False) -
     entry = {"row_length_m": a.row_length, "image": "320x240, f 307.5 px", "fps": 7.5,
              "truth": {d: {"count": g["count"], "frames": g["frames"], "passes": g["passes"]} for d, g in gt.items()},
              "paper": PAPER, "rows": rows, "partial": partial, "seconds": round(time.perf_counter() - t0, 1)}
-    record("count", entry)
+    entry["sets"] = a.extra_sets
+    record(a.results, entry)
     md = ["# Counting over multi-pass drives (bench_count.py)", "",
           f"Machine: {machine()['cpu']} ({machine()['cores']} cores, shared). Row {a.row_length:g} m, images "
           "320x240, 7.5 frames/s. Lee et al. (real pear orchard, 1891 fruits): count error +3.8 %, accuracy "
@@ -241,9 +253,9 @@ def write_results(a, base: dict, rows: list, t0: float, partial: bool = False) -
           "(Lobefaro et al. 2025) over the whole drive, confirmed at N_min.",
           "", "Partial run: only the cases that finished in time." if partial else "",
           "", "True counts: " + ", ".join(f"{d} {g['count']} fruits ({g['frames']} frames)" for d, g in gt.items()),
-          "", table(rows)]
-    (RESULTS / "count.md").write_text("\n".join(md))
-    print((RESULTS / "count.md").read_text())
+          "", f"Overrides for every case: {' '.join(a.extra_sets)}" if a.extra_sets else "", "", table(rows)]
+    (RESULTS / f"{a.results}.md").write_text("\n".join(md))
+    print((RESULTS / f"{a.results}.md").read_text())
 
 
 if __name__ == "__main__":

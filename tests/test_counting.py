@@ -124,11 +124,14 @@ def test_size_depth_range_holds_the_fruit_and_refuses_a_box_with_no_point_there(
     assert loc.how[0] == HOW_SIZE and np.isnan(loc.positions_world[0]).all()
 
 
-def test_farthest_surface_needs_a_share_of_the_points():
-    leaf, fruit = np.full(6, 0.50), np.linspace(0.60, 0.62, 5)
-    assert farthest_surface(np.concatenate([leaf, fruit]), 0.015).tolist() == [False] * 6 + [True] * 5
-    leak = np.array([0.9])  # one point seen through a gap in the splats: not a surface
-    assert farthest_surface(np.concatenate([fruit, leak]), 0.015).tolist() == [True] * 5 + [False]
+def test_farthest_surface_is_the_last_peak_with_a_share_of_the_points():
+    # an inclined leaf (0.48-0.57 m, no gap to the fruit) in front of a fruit's surface piled at 0.60-0.63 m
+    leaf, fruit = np.linspace(0.48, 0.57, 30), np.linspace(0.58, 0.63, 40)
+    got = farthest_surface(np.concatenate([leaf, fruit]), 0.015)
+    assert not got[:30].any() and got[30:].sum() >= 20  # most of the fruit's points, none of the leaf's
+    leak = np.array([0.9, 0.9])  # points seen past the rim: too few to be the surface
+    got = farthest_surface(np.concatenate([fruit, leak]), 0.015)
+    assert got[:40].sum() >= 20 and not got[40:].any()
 
 
 def test_database_cma_gate_and_one_to_one():
@@ -252,11 +255,12 @@ def test_pass_alignment_recovers_the_drift_and_merges_each_fruit_once():
     off = np.array([0.08, -0.05, 0.0])
     inst, passes = _two_pass_instances(off)
     owner = np.array([int(f[0] >= 100) for f in inst.frames])
-    offsets, support = pass_offsets(inst.positions, np.ones(len(inst), bool), owner, 0.154, 0.054)
+    offsets, support, votes = pass_offsets(inst.positions, np.ones(len(inst), bool), owner, 0.154, 0.054)
     np.testing.assert_allclose(offsets[1], -off, atol=0.004)
-    assert support[1] >= 35
+    assert support[1] >= 35 and votes[1, 0] == support[1] and votes[1, 1] >= support[1]
     res = finish(inst, 3, 0.154, 0.1, 3, passes, 0.054)
     assert res.count == 45  # 40 seen twice, 5 new
+    assert res.pass_alignment[0]["applied"] and res.pass_alignment[0]["agree"] == support[1]
     base = finish(inst, 3, 0.154, 0.1, 3)  # closest-first merge on the drifted positions
     assert base.count > res.count
     # a minority agreeing on a shift (localisation scatter, chance neighbours) moves nothing
@@ -268,8 +272,9 @@ def test_pass_alignment_recovers_the_drift_and_merges_each_fruit_once():
     u = rng.normal(size=(len(late) - 12, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     scatter[late[12:]] += -off + u * rng.uniform(0.06, 0.14, (len(late) - 12, 1))
-    off_minor, sup_minor = pass_offsets(scatter, np.ones(len(inst), bool), owner_minor, 0.154, 0.054)
+    off_minor, sup_minor, votes_minor = pass_offsets(scatter, np.ones(len(inst), bool), owner_minor, 0.154, 0.054)
     assert np.allclose(off_minor[1], 0) and sup_minor[1] == 0
+    assert 12 <= votes_minor[1, 0] < 0.5 * votes_minor[1, 1]  # the drift's 12 found, refused as a minority
     # without drift the alignment finds (almost) nothing to move and nothing changes
     inst0, _ = _two_pass_instances(np.zeros(3))
     assert finish(inst0, 3, 0.154, 0.1, 3, passes, 0.054).count == 45

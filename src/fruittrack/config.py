@@ -530,11 +530,13 @@ class CountingConfig:
     (0.9 x 0.06 m = 0.054 m for the simulated sweet peppers; 0.9 x 0.083 m = 0.075 m for Lee et al.'s pears).
     """
 
-    # Diameter range of the counted fruit (metres; the simulated sweet peppers: 0.06-0.10, Lee et al.'s pears
-    # 0.083-0.095). The smallest sets the default gate and the frustum's depth band; with the largest it bounds
-    # the depth at which input B takes a box's map points (see bound_depth_by_size).
+    # Size range of the counted fruit (metres): the smallest width, and the largest extent in any direction (the
+    # length of an elongated fruit). The smallest width sets the default gate and the frustum's depth band; both
+    # bound the depth at which input B takes a box's map points (bound_depth_by_size). The simulated sweet
+    # peppers: 0.06-0.10 m mean extent with elongation up to 1.3, so 0.06 and 0.13; Lee et al.'s pears 83-95 mm
+    # wide. docs/defaults.md: how to set them for a crop.
     fruit_min_diameter_m: float = 0.06
-    fruit_max_diameter_m: float = 0.10
+    fruit_max_diameter_m: float = 0.13
     gate_fraction_of_diameter: float = 0.9
     # None: gate_fraction_of_diameter * fruit_min_diameter_m. Lee et al.: 0.075 m.
     gate_m: Optional[float] = None

@@ -224,6 +224,8 @@ class CountResult:
     first_frame: np.ndarray
     last_frame: np.ndarray
     diameter_m: np.ndarray
+    # per pass after the first: its offset, whether shifted, and the votes (:func:`pass_offsets`)
+    pass_alignment: list = dataclasses.field(default_factory=list)
 
     @property
     def count(self) -> int:
@@ -296,9 +298,10 @@ def pass_of_instances(inst: Instances, pass_of_frame: np.ndarray) -> np.ndarray:
 
 
 def pass_offsets(positions: np.ndarray, candidates: np.ndarray, owner: np.ndarray, radius_m: float,
-                 tolerance_m: float, min_support: int = 3) -> tuple[np.ndarray, np.ndarray]:
+                 tolerance_m: float, min_support: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Translation per pass that brings its fruits onto those of the earlier passes: ``(offsets (P,3), support
-    (P,))``, pass 0 fixed; ``owner (M,)`` is each instance's pass.
+    (P,), votes (P,2))``, pass 0 fixed; ``owner (M,)`` is each instance's pass; ``votes[p]`` = (instances
+    agreeing on the best shift, instances voting), whether the shift was applied or not.
 
     Drift at a turn shifts a whole pass (Lee et al. Sec. 6.2.1), so the fruits seen again in pass p sit at one
     common displacement from their first instances, while chance neighbours scatter. Pass p starts from pass
@@ -314,6 +317,7 @@ def pass_offsets(positions: np.ndarray, candidates: np.ndarray, owner: np.ndarra
 
     n_pass = int(owner.max()) + 1 if len(owner) else 1
     offsets, support = np.zeros((n_pass, 3)), np.zeros(n_pass, np.int64)
+    votes = np.zeros((n_pass, 2), np.int64)
     corrected = np.array(positions, np.float64)
     for p in range(1, n_pass):
         offsets[p] = offsets[p - 1]
@@ -333,13 +337,12 @@ def pass_offsets(positions: np.ndarray, candidates: np.ndarray, owner: np.ndarra
                 # them on drifted simulated drives, 0.2-0.4 for chance or localisation scatter); a shift within
                 # the gate is left to the association, which absorbs it anyway
                 voters = len(np.unique(who))
-                log.info("pass %d: %d of %d voting fruits agree on a shift of %.3f m", p, agree[best], voters,
-                         float(np.linalg.norm(step)))
+                votes[p] = agree[best], voters
                 if agree[best] >= max(min_support, 0.5 * voters) and np.linalg.norm(step) > tolerance_m:
                     offsets[p] = offsets[p] + step
                     support[p] = agree[best]
         corrected[owner == p] = positions[owner == p] + offsets[p]
-    return offsets, support
+    return offsets, support, votes
 
 
 def finish(inst: Instances, min_observations: int, merge_radius_m: float | None,
@@ -353,12 +356,16 @@ def finish(inst: Instances, min_observations: int, merge_radius_m: float | None,
     by the wide merge radius and reach N_min.
     """
     confirmed = confirmed_runs(inst.frames, min_observations, max_gap_frames)
+    alignment: list[dict] = []
     if merge_radius_m and pass_of_frame is not None and len(pass_of_frame) and gate_m > 0:
         owner = pass_of_instances(inst, pass_of_frame)
-        offsets, support = pass_offsets(inst.positions, confirmed, owner, merge_radius_m, gate_m)
+        offsets, support, votes = pass_offsets(inst.positions, confirmed, owner, merge_radius_m, gate_m)
         for p in range(1, len(offsets)):
-            log.info("pass %d: shifted by (%.3f, %.3f, %.3f) m onto the earlier passes (%d fruits agree)", p,
-                     *offsets[p], support[p])
+            log.info("pass %d: shifted by (%.3f, %.3f, %.3f) m onto the earlier passes (%d of %d voting fruits "
+                     "agree on the best shift)", p, *offsets[p], *votes[p])
+            alignment.append({"pass": p, "offset_m": [round(float(v), 4) for v in offsets[p]],
+                              "applied": bool(support[p] > 0), "agree": int(votes[p, 0]),
+                              "voters": int(votes[p, 1])})
         inst = dataclasses.replace(inst, positions=inst.positions + offsets[owner])
     lut = merge_duplicates(inst, confirmed, merge_radius_m, max_shared_fraction) if merge_radius_m else {}
     groups: dict[int, list[int]] = {}
@@ -377,4 +384,4 @@ def finish(inst: Instances, min_observations: int, merge_radius_m: float | None,
         d = inst.diameter_m[ks]
         dm.append(float(np.nanmedian(d)) if np.isfinite(d).any() else float("nan"))
     return CountResult(inst, confirmed, lut, ids, np.array(pos).reshape(-1, 3), np.array(n, np.int64),
-                       np.array(f0, np.int64), np.array(f1, np.int64), np.array(dm, np.float64))
+                       np.array(f0, np.int64), np.array(f1, np.int64), np.array(dm, np.float64), alignment)

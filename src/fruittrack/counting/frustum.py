@@ -105,15 +105,17 @@ def zbuffer(points_cam: np.ndarray, uv: np.ndarray, f_px: float, spacing_m: floa
 
 def size_depth_range(box_xyxy: np.ndarray, f_px: float, diameter_range_m: tuple[float, float],
                      border: bool = False) -> tuple[float, float]:
-    """Depths ``(z_lo, z_hi)`` at which the map points of a box can lie on a fruit of a diameter in
-    ``diameter_range_m``: a sphere of diameter D whose silhouette spans s pixels has its front at
+    """Depths ``(z_lo, z_hi)`` at which the map points of a box can lie on a fruit whose width is at least
+    ``diameter_range_m[0]`` and whose largest extent (its length, for an elongated fruit) is at most
+    ``diameter_range_m[1]``: a fruit of size D whose silhouette spans s pixels has its front at
     z = D (f - s/2) / s (the inverse of the size estimate in the module doc).
 
-    s is the box's longer side (a partly hidden fruit's box is cut on one side more often than on both), one
-    pixel more for the near bound (box quantisation); the far bound adds the radius of the largest fruit (the
-    points of the whole box reach back to the fruit's limb). A box cut by the image border has no near bound:
-    its size says nothing of the fruit's. A leaf in front of a fruit lies nearer than the near bound once it is
-    more than (D_max / D_min - 1) x the depth in front; the rest is told apart by :func:`farthest_surface_depth`."""
+    s is the box's longer side. Far bound: the box is at most the fruit's silhouette (a box of a partly hidden
+    or cut fruit is smaller), so z <= D_max (f - s/2) / s, plus D_max / 2 (the points reach back to the fruit's
+    rim). Near bound: the fruit's silhouette is at least D_min wide, so a complete box means z >= D_min (f - s')
+    / s' with s' = s + 1 (box quantisation); a box cut by the image border has none. A leaf more than
+    (D_max / D_min - 1) x the depth in front of the fruit is thus refused; a nearer one is told apart by
+    :func:`farthest_surface`."""
     x1, y1, x2, y2 = np.asarray(box_xyxy, np.float64)
     s = max(x2 - x1, y2 - y1, 1.0)
     d_min, d_max = diameter_range_m
@@ -122,26 +124,25 @@ def size_depth_range(box_xyxy: np.ndarray, f_px: float, diameter_range_m: tuple[
     return z_lo, z_hi
 
 
-def farthest_surface(depths_m: np.ndarray, gap_m: float, min_share: float = 0.25) -> np.ndarray:
-    """(N,) bool: the points of the farthest surface among a box's visible points ``depths_m (N,)``: the depths
-    split where consecutive ones are more than ``gap_m`` apart, and the farthest group holding at least
-    ``min_share`` of the points (and two, when there are two) wins.
+def farthest_surface(depths_m: np.ndarray, bin_m: float, min_share: float = 0.5) -> np.ndarray:
+    """(N,) bool: the points of the farthest surface among a box's visible points ``depths_m (N,)``.
 
-    Why the farthest: what hides part of a fruit lies in front of it (a leaf, a stem), and behind the fruit's
-    centre nothing is visible, so among the surfaces at a depth the box's size allows the fruit is the last one.
-    The share keeps a few points seen through a gap between the splats of the front surface from winning."""
+    The depths are binned (``bin_m``); every local maximum of the histogram is a surface, and the farthest one
+    whose bin holds at least ``min_share`` of the fullest bin's points wins; its points are those within 1.5
+    bins of that bin's centre. Why the farthest: what hides part of a fruit lies in front of it (a leaf, a
+    stem), and behind the fruit nothing is visible through it, so among the surfaces at a depth the box's size
+    allows the fruit is the last. Why peaks, not gaps between depths: an inclined leaf spans depths up to the
+    fruit behind it without a gap, while each surface still piles its points at its own depth. The share keeps
+    a few points seen past the fruit's rim (or through a gap between the splats in front) from winning."""
     z = np.asarray(depths_m, np.float64)
-    order = np.argsort(z, kind="stable")
-    zs = z[order]
-    starts = np.concatenate([[0], np.flatnonzero(np.diff(zs) > gap_m) + 1, [len(zs)]])
-    need = max(min_share * len(z), min(2, len(z)))
-    out = np.zeros(len(z), bool)
-    for a, b in zip(starts[-2::-1], starts[:0:-1]):  # groups from the farthest
-        if b - a >= need:
-            out[order[a:b]] = True
-            return out
-    out[:] = True  # no group holds the share: scattered points, all of them
-    return out
+    if not len(z):
+        return np.zeros(0, bool)
+    b = float(bin_m)
+    h = np.bincount(np.floor((z - z.min()) / b).astype(np.int64))
+    hp = np.concatenate([[0], h, [0]])
+    peak = (h > 0) & (h >= hp[:-2]) & (h >= hp[2:]) & (h >= min_share * h.max())
+    centre = z.min() + (int(np.flatnonzero(peak)[-1]) + 0.5) * b
+    return np.abs(z - centre) <= 1.5 * b
 
 
 def _central_points(zb: np.ndarray, pc_all: np.ndarray, box: np.ndarray, scale: float,
@@ -155,7 +156,7 @@ def _central_points(zb: np.ndarray, pc_all: np.ndarray, box: np.ndarray, scale: 
 
 
 def _points_by_size(zb: np.ndarray, pc_all: np.ndarray, box: np.ndarray, K: np.ndarray, scale: float,
-                    center_area_fraction: float, z_range_m: tuple[float, float], gap_m: float) -> tuple[int, np.ndarray | None]:
+                    center_area_fraction: float, z_range_m: tuple[float, float], bin_m: float) -> tuple[int, np.ndarray | None]:
     """The fruit's visible surface in a box, bounded by the depths its size allows (:func:`size_depth_range`).
 
     Of the points the camera sees in the box's inscribed ellipse (a round fruit fills it: the fruit and what
@@ -170,7 +171,7 @@ def _points_by_size(zb: np.ndarray, pc_all: np.ndarray, box: np.ndarray, K: np.n
     pc = pc[(pc[:, 2] >= z_range_m[0]) & (pc[:, 2] <= z_range_m[1])]
     if not len(pc):
         return HOW_SIZE, None
-    pc = pc[farthest_surface(pc[:, 2], gap_m)]
+    pc = pc[farthest_surface(pc[:, 2], bin_m)]
     lo, hi = float(pc[:, 2].min()), float(pc[:, 2].max())
     central = pc_all[_visible_in(zb, central_box(box, center_area_fraction), scale)]
     central = central[(central[:, 2] >= lo) & (central[:, 2] <= hi)]
@@ -238,7 +239,7 @@ def localise_boxes(points_cam: np.ndarray, uv: np.ndarray, boxes_xyxy: np.ndarra
             how, pc = _central_points(zb, pc_all, box, scale, center_area_fraction)
         else:
             how, pc = _points_by_size(zb, pc_all, box, K, scale, center_area_fraction, z_range_m=size_depth_range(
-                box, f, fruit_diameter_range_m, border), gap_m=max(1.5 * spacing_m, 0.25 * fruit_diameter_range_m[0]))
+                box, f, fruit_diameter_range_m, border), bin_m=max(1.5 * spacing_m, 0.25 * fruit_diameter_range_m[0]))
         out.how[k] = how
         if pc is None:
             continue

@@ -171,7 +171,7 @@ def _write_results(stage: Path, res: CountResult, cfg: Config, map_points: np.nd
                "confirmed_before_merge": int(res.confirmed.sum()), "merged": len(res.lut),
                "gate_m": round(c.resolved_gate_m(), 6), "min_observations": c.min_observations,
                "confirm_max_gap_frames": c.confirm_max_gap_frames,
-               "merge_radius_m": merge_radius_m(cfg), "scope": c.scope,
+               "merge_radius_m": merge_radius_m(cfg), "scope": c.scope, "pass_alignment": res.pass_alignment,
                "cells": int(grid.counts.size), "cell_size_m": c.cell_size_m,
                "max_density_per_m2": float(grid.density_per_m2.max()) if grid.counts.size else 0.0,
                "seconds": round(seconds, 3), **extra}
