@@ -221,6 +221,7 @@ counting:
   map_spacing_m: null
   depth_band_fraction_of_diameter: 0.5
   min_size_fraction_of_diameter: 0.5
+  bound_depth_by_size: true
   position: center
   max_range_m: 2.5
   max_time_gap_s: 0.2

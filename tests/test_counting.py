@@ -13,7 +13,7 @@ from fruittrack.counting.database import (FruitDatabase, confirmed_runs, finish,
 from fruittrack.counting.density import (colormap, density_grid, grid_to_csv, grid_to_geojson, heatmap_layout,
                                          local_to_lonlat, read_density_csv, render_heatmap)
 from fruittrack.counting.frustum import (HOW_BOX, HOW_CENTER, HOW_GATED, HOW_NONE, HOW_SIZE, HOW_SMALL, central_box,
-                                         farthest_surface, localise_boxes, project_points, size_depth_range)
+                                         farthest_surface, localise_boxes, project_points, size_min_depth)
 from fruittrack.errors import InputError
 
 K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
@@ -102,25 +102,24 @@ def test_size_bound_localises_the_fruit_behind_a_leaf_not_the_leaf(leaf_z):
     kw = dict(spacing_m=0.004, depth_min_m=0.25, depth_max_m=1.0)
     old = localise_boxes(pc, uv, box, K, np.eye(4), W, H, **kw)
     assert old.depth_m[0] == pytest.approx(leaf_z, abs=0.01)  # Lee et al.'s central 10 %: the leaf
-    new = localise_boxes(pc, uv, box, K, np.eye(4), W, H, fruit_diameter_range_m=(0.06, 0.10), **kw)
+    new = localise_boxes(pc, uv, box, K, np.eye(4), W, H, fruit_min_diameter_m=0.06, **kw)
     assert new.how[0] == HOW_BOX  # nothing of the fruit in the centre: its front on the box centre's ray
     # within a quarter of the smallest fruit (the gate is 0.9 of it); the ring's front lies a few mm behind the cap's
     np.testing.assert_allclose(new.positions_world[0], fruit, atol=0.015)
     assert new.diameters_m[0] == pytest.approx(2 * r, rel=0.15)
 
 
-def test_size_depth_range_holds_the_fruit_and_refuses_a_box_with_no_point_there():
+def test_size_min_depth_keeps_the_fruit_and_refuses_a_box_with_no_point_there():
     f = K[0, 0]
     for d, z in ((0.06, 0.5), (0.10, 0.5), (0.08, 0.9)):
         box = _box_of(np.array([0.0, 0.0, z + d / 2]), d / 2)
-        lo, hi = size_depth_range(box, f, (0.06, 0.10))
-        assert lo <= z <= hi
-        assert size_depth_range(box, f, (0.06, 0.10), border=True)[0] == 0.0
-    # a 60 mm fruit's box with only a wall 1 m behind it in the map: no point at a depth its size allows
+        assert 0.8 * (0.06 / d) * z < size_min_depth(box, f, 0.06) <= z  # never refuses the fruit, close below
+        assert size_min_depth(box, f, 0.06, border=True) == 0.0
+    # a 60 mm fruit's box with only a sheet 0.1 m in front of the camera: nearer than any such fruit could be
     box = _box_of(np.array([0.0, 0.0, 0.53]), 0.03)
-    pc, uv, _ = project_points(_plane(1.5, 1.0, 0.01), np.eye(4), K, W, H)
-    loc = localise_boxes(pc, uv, box[None], K, np.eye(4), W, H, spacing_m=0.01, depth_max_m=2.0,
-                         fruit_diameter_range_m=(0.06, 0.10))
+    pc, uv, _ = project_points(_plane(0.1, 0.2, 0.002), np.eye(4), K, W, H)
+    loc = localise_boxes(pc, uv, box[None], K, np.eye(4), W, H, spacing_m=0.002, depth_min_m=0.05, depth_max_m=2.0,
+                         fruit_min_diameter_m=0.06)
     assert loc.how[0] == HOW_SIZE and np.isnan(loc.positions_world[0]).all()
 
 

@@ -530,13 +530,10 @@ class CountingConfig:
     (0.9 x 0.06 m = 0.054 m for the simulated sweet peppers; 0.9 x 0.083 m = 0.075 m for Lee et al.'s pears).
     """
 
-    # Size range of the counted fruit (metres): the smallest width, and the largest extent in any direction (the
-    # length of an elongated fruit). The smallest width sets the default gate and the frustum's depth band; both
-    # bound the depth at which input B takes a box's map points (bound_depth_by_size). The simulated sweet
-    # peppers: 0.06-0.10 m mean extent with elongation up to 1.3, so 0.06 and 0.13; Lee et al.'s pears 83-95 mm
-    # wide. docs/defaults.md: how to set them for a crop.
+    # Smallest width of the counted fruit (metres; the simulated sweet peppers 0.06, Lee et al.'s pears 0.083):
+    # sets the default gate, the frustum's depth band and, for input B, how near a box's fruit can be
+    # (bound_depth_by_size). docs/defaults.md: how to set it for a crop.
     fruit_min_diameter_m: float = 0.06
-    fruit_max_diameter_m: float = 0.13
     gate_fraction_of_diameter: float = 0.9
     # None: gate_fraction_of_diameter * fruit_min_diameter_m. Lee et al.: 0.075 m.
     gate_m: Optional[float] = None
@@ -580,10 +577,10 @@ class CountingConfig:
     # A box (not cut by the image border) whose size at the found depth means a fruit smaller than this fraction of
     # fruit_min_diameter_m is refused: a fruit further back seen through a gap, localised on the leaves in front.
     min_size_fraction_of_diameter: float = 0.5
-    # Input B: keep only the box's map points at a depth where a fruit of fruit_min/max_diameter_m would span the
-    # box's pixels (z ~ f D / w), and of those the farthest surface: a leaf in front of a partly hidden fruit is
-    # nearer than the fruit, so it is refused instead of becoming an instance of its own. false: the median of
-    # the box's central points (session 6).
+    # Input B: keep only the box's map points no nearer than a fruit fruit_min_diameter_m wide spanning the box's
+    # pixels would be (z >= f D_min / w), and of those the farthest surface in the box's ellipse: a leaf in front
+    # of a partly hidden fruit is nearer than the fruit, so it is refused instead of becoming an instance of its
+    # own. false: the median of the box's central points (session 6).
     bound_depth_by_size: bool = True
     # surface: the centroid of those points (Lee et al.); center: moved one estimated radius further along the
     # viewing ray, so views from both sides of a row agree (the RGB-D path's tracking.centroid does the same).

@@ -17,6 +17,14 @@ their centroid. What is not in the paper, and why:
 - size check: a box (not cut by the image border) whose size at the found depth means a fruit smaller than
   ``min_diameter_m`` is refused (``how = -3``): typically a fruit of the row behind seen through a gap in the
   foliage, whose central pixels show the leaves in front of it.
+- size bound (``fruit_min_diameter_m``, ``counting.bound_depth_by_size``): the central 10 % of a partly
+  hidden fruit's box often shows the leaf in front of it, 5-26 cm nearer, and those views made instances of their
+  own (the simulated drives: +39 to +64 % with perfect boxes). With the smallest fruit's width the box's size
+  bounds how near its fruit can be (:func:`size_min_depth`); of the visible points in the box's inscribed
+  ellipse at such depths the fruit is the farthest surface (:func:`farthest_surface`), and its points in the
+  central part give the position (Lee et al.'s rule on the fruit alone). A leaf hiding the whole central part
+  leaves the fruit's front on the ray through the box centre (``how = 1``); a box with no visible point at a
+  depth its size allows is not localised (``how = -4``).
 
 The fruit's diameter is estimated from the box: d = s z / (f - s/2) with s = sqrt(box width x height) in pixels at
 the front depth z (the silhouette of a sphere, as :mod:`fruittrack.instances`).
@@ -36,7 +44,7 @@ class Localised:
     positions_world: np.ndarray  # (K,3), NaN where not localised
     diameters_m: np.ndarray  # (K,)
     depth_m: np.ndarray  # (K,) mean depth of the kept points
-    how: np.ndarray  # (K,) HOW_CENTER | HOW_BOX | HOW_NONE | HOW_GATED (depth outside the gate)
+    how: np.ndarray  # (K,) HOW_CENTER | HOW_BOX | HOW_NONE | HOW_GATED (depth outside the gate) | HOW_SMALL | HOW_SIZE
     n_points: np.ndarray  # (K,) points kept
 
 
@@ -74,7 +82,7 @@ def map_spacing_m(points: np.ndarray, sample: int = 20000, seed: int = 0) -> flo
 
 
 def zbuffer(points_cam: np.ndarray, uv: np.ndarray, f_px: float, spacing_m: float, scale: float, width: int,
-            height: int) -> np.ndarray:
+            height: int, footprint: float = 0.5) -> np.ndarray:
     """Index of the nearest point per pixel of a ``scale``-times smaller image (-1: none), each point splatted
     over its footprint (``spacing_m`` at its depth, at most 7 x 7 pixels): which map point the camera sees."""
     ws, hs = max(int(np.ceil(width * scale)), 1), max(int(np.ceil(height * scale)), 1)
@@ -84,7 +92,7 @@ def zbuffer(points_cam: np.ndarray, uv: np.ndarray, f_px: float, spacing_m: floa
     z = points_cam[:, 2]
     u = np.floor(uv[:, 0] * scale).astype(np.int64)
     v = np.floor(uv[:, 1] * scale).astype(np.int64)
-    r = np.clip(np.ceil(0.5 * spacing_m * f_px * scale / z - 0.5), 0, 3).astype(np.int64)
+    r = np.clip(np.ceil(footprint * spacing_m * f_px * scale / z - 0.5), 0, 3).astype(np.int64)
     pix, dep, idx = [], [], []
     for rv in np.unique(r).tolist():
         sel = np.flatnonzero(r == rv)
@@ -103,28 +111,23 @@ def zbuffer(points_cam: np.ndarray, uv: np.ndarray, f_px: float, spacing_m: floa
     return out.reshape(hs, ws)
 
 
-def size_depth_range(box_xyxy: np.ndarray, f_px: float, diameter_range_m: tuple[float, float],
-                     border: bool = False) -> tuple[float, float]:
-    """Depths ``(z_lo, z_hi)`` at which the map points of a box can lie on a fruit whose width is at least
-    ``diameter_range_m[0]`` and whose largest extent (its length, for an elongated fruit) is at most
-    ``diameter_range_m[1]``: a fruit of size D whose silhouette spans s pixels has its front at
-    z = D (f - s/2) / s (the inverse of the size estimate in the module doc).
+def size_min_depth(box_xyxy: np.ndarray, f_px: float, min_diameter_m: float, border: bool = False) -> float:
+    """The nearest depth at which the map points of a box can lie on a fruit at least ``min_diameter_m`` wide: a
+    fruit of size D whose silhouette spans s pixels has its front at z = D (f - s/2) / s (the inverse of the
+    size estimate in the module doc), and a complete box spans at least the fruit's width.
 
-    s is the box's longer side. Far bound: the box is at most the fruit's silhouette (a box of a partly hidden
-    or cut fruit is smaller), so z <= D_max (f - s/2) / s, plus D_max / 2 (the points reach back to the fruit's
-    rim). Near bound: the fruit's silhouette is at least D_min wide, so a complete box means z >= D_min (f - s')
-    / s' with s' = s + 1 (box quantisation); a box cut by the image border has none. A leaf more than
-    (D_max / D_min - 1) x the depth in front of the fruit is thus refused; a nearer one is told apart by
-    :func:`farthest_surface`."""
+    s is the box's longer side plus one pixel (box quantisation). A box cut by the image border has no bound
+    (0): its size says nothing of the fruit's. A leaf more than (D / D_min - 1) x the depth in front of a fruit
+    of size D is refused; a nearer one is told apart by :func:`farthest_surface`. No far bound: a detector's
+    box is often larger than the fruit (padding, jitter), and a far bound from it then cuts the fruit of the
+    row behind seen through a gap while keeping the leaves in front of it, which are in the depth gate; a
+    surface taken too far is refused by the depth gate instead."""
     x1, y1, x2, y2 = np.asarray(box_xyxy, np.float64)
-    s = max(x2 - x1, y2 - y1, 1.0)
-    d_min, d_max = diameter_range_m
-    z_lo = 0.0 if border else d_min * (f_px - (s + 1) / 2) / (s + 1)
-    z_hi = d_max * (f_px - s / 2) / s + d_max / 2
-    return z_lo, z_hi
+    s = max(x2 - x1, y2 - y1, 1.0) + 1.0
+    return 0.0 if border else float(min_diameter_m * (f_px - s / 2) / s)
 
 
-def farthest_surface(depths_m: np.ndarray, bin_m: float, min_share: float = 0.5) -> np.ndarray:
+def farthest_surface(depths_m: np.ndarray, bin_m: float, min_share: float = 0.65) -> np.ndarray:
     """(N,) bool: the points of the farthest surface among a box's visible points ``depths_m (N,)``.
 
     The depths are binned (``bin_m``); every local maximum of the histogram is a surface, and the farthest one
@@ -133,7 +136,10 @@ def farthest_surface(depths_m: np.ndarray, bin_m: float, min_share: float = 0.5)
     stem), and behind the fruit nothing is visible through it, so among the surfaces at a depth the box's size
     allows the fruit is the last. Why peaks, not gaps between depths: an inclined leaf spans depths up to the
     fruit behind it without a gap, while each surface still piles its points at its own depth. The share keeps
-    a few points seen past the fruit's rim (or through a gap between the splats in front) from winning."""
+    a few points seen past the fruit's rim (or through a gap between the splats in front) from winning: a map
+    built from both sides of a row holds every fruit's back, and seen through such gaps it makes a sparse
+    surface behind the fruit. 0.65: the worst share of per-view errors beyond the gate over the three simulated
+    drives was 20 % at 0.5 (both_sides: the fruits' backs), 9 % at 0.65, 8 % at 0.8 (more leaves taken)."""
     z = np.asarray(depths_m, np.float64)
     if not len(z):
         return np.zeros(0, bool)
@@ -156,8 +162,8 @@ def _central_points(zb: np.ndarray, pc_all: np.ndarray, box: np.ndarray, scale: 
 
 
 def _points_by_size(zb: np.ndarray, pc_all: np.ndarray, box: np.ndarray, K: np.ndarray, scale: float,
-                    center_area_fraction: float, z_range_m: tuple[float, float], bin_m: float) -> tuple[int, np.ndarray | None]:
-    """The fruit's visible surface in a box, bounded by the depths its size allows (:func:`size_depth_range`).
+                    center_area_fraction: float, z_min_m: float, bin_m: float) -> tuple[int, np.ndarray | None]:
+    """The fruit's visible surface in a box, no nearer than its size allows (:func:`size_min_depth`).
 
     Of the points the camera sees in the box's inscribed ellipse (a round fruit fills it: the fruit and what
     hides it, not what lies beside it) at an allowed depth, the fruit is the farthest surface
@@ -168,7 +174,7 @@ def _points_by_size(zb: np.ndarray, pc_all: np.ndarray, box: np.ndarray, K: np.n
     if not len(ids):
         return HOW_NONE, None
     pc = pc_all[ids]
-    pc = pc[(pc[:, 2] >= z_range_m[0]) & (pc[:, 2] <= z_range_m[1])]
+    pc = pc[pc[:, 2] >= z_min_m]
     if not len(pc):
         return HOW_SIZE, None
     pc = pc[farthest_surface(pc[:, 2], bin_m)]
@@ -206,7 +212,7 @@ def localise_boxes(points_cam: np.ndarray, uv: np.ndarray, boxes_xyxy: np.ndarra
                    center_area_fraction: float = 0.1, depth_band_fraction: float = 0.5, position: str = "center",
                    depth_min_m: float = 0.0, depth_max_m: float = np.inf, min_depth_m: float = 0.4,
                    min_diameter_m: float = 0.0,
-                   fruit_diameter_range_m: tuple[float, float] | None = None) -> Localised:
+                   fruit_min_diameter_m: float | None = None) -> Localised:
     """Positions of the boxes ``(K,4) xyxy`` of one image from the projected map points (see the module doc).
 
     Visibility: the points are splatted into a z-buffer (:func:`zbuffer`) at a resolution where a point at
@@ -216,7 +222,8 @@ def localise_boxes(points_cam: np.ndarray, uv: np.ndarray, boxes_xyxy: np.ndarra
     ``HOW_GATED`` (NaN position): the RGB-D path's depth gate, which keeps the rows behind out of the count. A
     box not touching the image border whose size at that depth means a fruit smaller than ``min_diameter_m`` is
     ``HOW_SMALL`` (NaN position): a far fruit seen through a gap in the foliage whose central pixels show the
-    leaves in front of it.
+    leaves in front of it. With ``fruit_min_diameter_m`` (the smallest fruit's width) the points are taken by
+    :func:`_points_by_size` instead (module doc); ``HOW_SIZE``: none at a depth the box's size allows.
     """
     boxes = np.asarray(boxes_xyxy, np.float64).reshape(-1, 4)
     n = len(boxes)
@@ -235,11 +242,12 @@ def localise_boxes(points_cam: np.ndarray, uv: np.ndarray, boxes_xyxy: np.ndarra
     zb = zbuffer(pc_all, uv_s, f, spacing_m, scale, width, height)
     for k, box in enumerate(boxes):
         border = box[0] <= 2 or box[1] <= 2 or box[2] >= width - 2 or box[3] >= height - 2
-        if fruit_diameter_range_m is None:
+        if fruit_min_diameter_m is None:
             how, pc = _central_points(zb, pc_all, box, scale, center_area_fraction)
         else:
-            how, pc = _points_by_size(zb, pc_all, box, K, scale, center_area_fraction, z_range_m=size_depth_range(
-                box, f, fruit_diameter_range_m, border), bin_m=max(1.5 * spacing_m, 0.25 * fruit_diameter_range_m[0]))
+            how, pc = _points_by_size(zb, pc_all, box, K, scale, center_area_fraction,
+                                      size_min_depth(box, f, fruit_min_diameter_m, border),
+                                      bin_m=max(1.5 * spacing_m, 0.25 * fruit_min_diameter_m))
         out.how[k] = how
         if pc is None:
             continue

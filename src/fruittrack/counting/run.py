@@ -80,9 +80,8 @@ def check_config(cfg: Config) -> None:
         raise ConfigError(f"counting.cell_size_m: expected a positive number, got {c.cell_size_m}")
     if c.up_axis not in (0, 1, 2):
         raise ConfigError(f"counting.up_axis: expected 0, 1 or 2, got {c.up_axis}")
-    if not 0 < c.fruit_min_diameter_m <= c.fruit_max_diameter_m:
-        raise ConfigError(f"counting.fruit_min_diameter_m: expected positive and at most "
-                          f"counting.fruit_max_diameter_m ({c.fruit_max_diameter_m}), got {c.fruit_min_diameter_m}")
+    if not c.fruit_min_diameter_m > 0:
+        raise ConfigError(f"counting.fruit_min_diameter_m: expected a positive width, got {c.fruit_min_diameter_m}")
     if c.max_drift_m < 0:
         raise ConfigError(f"counting.max_drift_m: expected >= 0, got {c.max_drift_m}")
 
@@ -379,4 +378,4 @@ def _localise(data: _LidarData, index: "_GroundIndex", i: int, boxes_xyxy: np.nd
                           data.spacing_m, c.center_area_fraction, c.depth_band_fraction_of_diameter, c.position,
                           d.depth_min_m, d.depth_max_m, d.depth_min_m,
                           c.min_size_fraction_of_diameter * c.fruit_min_diameter_m,
-                          (c.fruit_min_diameter_m, c.fruit_max_diameter_m) if c.bound_depth_by_size else None)
+                          c.fruit_min_diameter_m if c.bound_depth_by_size else None)
