@@ -82,7 +82,7 @@ def map_spacing_m(points: np.ndarray, sample: int = 20000, seed: int = 0) -> flo
 
 
 def zbuffer(points_cam: np.ndarray, uv: np.ndarray, f_px: float, spacing_m: float, scale: float, width: int,
-            height: int, footprint: float = 0.5) -> np.ndarray:
+            height: int) -> np.ndarray:
     """Index of the nearest point per pixel of a ``scale``-times smaller image (-1: none), each point splatted
     over its footprint (``spacing_m`` at its depth, at most 7 x 7 pixels): which map point the camera sees."""
     ws, hs = max(int(np.ceil(width * scale)), 1), max(int(np.ceil(height * scale)), 1)
@@ -92,7 +92,7 @@ def zbuffer(points_cam: np.ndarray, uv: np.ndarray, f_px: float, spacing_m: floa
     z = points_cam[:, 2]
     u = np.floor(uv[:, 0] * scale).astype(np.int64)
     v = np.floor(uv[:, 1] * scale).astype(np.int64)
-    r = np.clip(np.ceil(footprint * spacing_m * f_px * scale / z - 0.5), 0, 3).astype(np.int64)
+    r = np.clip(np.ceil(0.5 * spacing_m * f_px * scale / z - 0.5), 0, 3).astype(np.int64)
     pix, dep, idx = [], [], []
     for rv in np.unique(r).tolist():
         sel = np.flatnonzero(r == rv)
