@@ -79,11 +79,17 @@ def test_count_rgbd_and_lidar_through_the_cli(drive, tmp_path, capsys):
     assert main(["-q", "eval-count", str(drive), "--pred", str(b)]) == 0
     mb = json.loads((b / "eval_count" / "metrics.json").read_text())["counting"]
     assert mb["matched"] >= 0.5 * info["count"]
+    # the leaf in front of a partly hidden fruit no longer makes a fruit of its own (session 6 counted 9 here)
+    assert abs(mb["pred_count"] - info["count"]) <= 1 and mb["false_positives"] <= 1
     # KITTI poses + times give the same result as TUM.
     k = tmp_path / "k"
     assert main(["-q", "count", str(drive), "--out", str(k), "--input", "lidar", "--pose-format", "kitti",
                  "--lidar-poses", str(drive / "lidar" / "poses_kitti.txt"), *_sets(SMALL)]) == 0
-    assert (k / "fruits.csv").read_text() == (b / "fruits.csv").read_text()
+    # the same fruits; positions within 1 mm (the two formats round the poses differently, and a map point on the
+    # edge of a depth bin of the frustum's surface rule can fall either side of it)
+    kt, tt = (np.loadtxt(x / "fruits.csv", delimiter=",", skiprows=1, ndmin=2) for x in (k, b))
+    assert kt.shape == tt.shape and (kt[:, [0, 4, 5, 6]] == tt[:, [0, 4, 5, 6]]).all()
+    np.testing.assert_allclose(kt[:, 1:4], tt[:, 1:4], atol=1e-3)
     capsys.readouterr()
     # Bad input: one line naming the file, exit 1.
     (tmp_path / "bad_boxes.txt").write_text("1,-1,a,b\n")
