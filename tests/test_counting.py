@@ -12,8 +12,8 @@ from fruittrack.counting.database import (FruitDatabase, confirmed_runs, finish,
                                           passes_from_positions)
 from fruittrack.counting.density import (colormap, density_grid, grid_to_csv, grid_to_geojson, heatmap_layout,
                                          local_to_lonlat, read_density_csv, render_heatmap)
-from fruittrack.counting.frustum import (HOW_BOX, HOW_CENTER, HOW_GATED, HOW_NONE, HOW_SMALL, central_box,
-                                         localise_boxes, project_points)
+from fruittrack.counting.frustum import (HOW_BOX, HOW_CENTER, HOW_GATED, HOW_NONE, HOW_SIZE, HOW_SMALL, central_box,
+                                         farthest_surface, localise_boxes, project_points, size_min_depth)
 from fruittrack.errors import InputError
 
 K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
@@ -82,6 +82,55 @@ def test_frustum_fallbacks_whole_box_none_gate_and_size():
     small = localise_boxes(pc, uv, box[None], K, np.eye(4), W, H, spacing_m=0.004, depth_min_m=0.3,
                            depth_max_m=1.0, min_diameter_m=0.2)
     assert small.how[0] == HOW_SMALL
+
+
+def _leaf_in_front_scene(leaf_z: float):
+    """A fruit (r 4 cm, centre 0.6 m) whose central pixels are hidden by a leaf at ``leaf_z``, before a wall."""
+    fruit, r = np.array([0.02, -0.01, 0.6]), 0.04
+    g = np.linspace(-0.03, 0.03, 11) * leaf_z  # hides the box's central 10 % (+-0.011 m at 0.5 m)
+    leaf = np.stack([*(a.ravel() for a in np.meshgrid(g, g)), np.full(g.size ** 2, leaf_z)], 1) + \
+        [*(fruit[:2] * leaf_z / fruit[2]), 0]  # on the ray to the fruit's centre
+    pts = np.concatenate([_sphere(fruit, r), leaf, _plane(1.5, 1.0, 0.01)])
+    pc, uv, _ = project_points(pts, np.eye(4), K, W, H)
+    return fruit, r, pc, uv
+
+
+@pytest.mark.parametrize("leaf_z", [0.30, 0.50])
+def test_size_bound_localises_the_fruit_behind_a_leaf_not_the_leaf(leaf_z):
+    fruit, r, pc, uv = _leaf_in_front_scene(leaf_z)
+    box = _box_of(fruit, r)[None]
+    kw = dict(spacing_m=0.004, depth_min_m=0.25, depth_max_m=1.0)
+    old = localise_boxes(pc, uv, box, K, np.eye(4), W, H, **kw)
+    assert old.depth_m[0] == pytest.approx(leaf_z, abs=0.01)  # Lee et al.'s central 10 %: the leaf
+    new = localise_boxes(pc, uv, box, K, np.eye(4), W, H, fruit_min_diameter_m=0.06, **kw)
+    assert new.how[0] == HOW_BOX  # nothing of the fruit in the centre: its front on the box centre's ray
+    # within a quarter of the smallest fruit (the gate is 0.9 of it); the ring's front lies a few mm behind the cap's
+    np.testing.assert_allclose(new.positions_world[0], fruit, atol=0.015)
+    assert new.diameters_m[0] == pytest.approx(2 * r, rel=0.15)
+
+
+def test_size_min_depth_keeps_the_fruit_and_refuses_a_box_with_no_point_there():
+    f = K[0, 0]
+    for d, z in ((0.06, 0.5), (0.10, 0.5), (0.08, 0.9)):
+        box = _box_of(np.array([0.0, 0.0, z + d / 2]), d / 2)
+        assert 0.8 * (0.06 / d) * z < size_min_depth(box, f, 0.06) <= z  # never refuses the fruit, close below
+        assert size_min_depth(box, f, 0.06, border=True) == 0.0
+    # a 60 mm fruit's box with only a sheet 0.1 m in front of the camera: nearer than any such fruit could be
+    box = _box_of(np.array([0.0, 0.0, 0.53]), 0.03)
+    pc, uv, _ = project_points(_plane(0.1, 0.2, 0.002), np.eye(4), K, W, H)
+    loc = localise_boxes(pc, uv, box[None], K, np.eye(4), W, H, spacing_m=0.002, depth_min_m=0.05, depth_max_m=2.0,
+                         fruit_min_diameter_m=0.06)
+    assert loc.how[0] == HOW_SIZE and np.isnan(loc.positions_world[0]).all()
+
+
+def test_farthest_surface_is_the_last_peak_with_a_share_of_the_points():
+    # an inclined leaf (0.48-0.57 m, no gap to the fruit) in front of a fruit's surface piled at 0.60-0.63 m
+    leaf, fruit = np.linspace(0.48, 0.57, 30), np.linspace(0.58, 0.63, 40)
+    got = farthest_surface(np.concatenate([leaf, fruit]), 0.015)
+    assert not got[:30].any() and got[30:].sum() >= 20  # most of the fruit's points, none of the leaf's
+    leak = np.array([0.9, 0.9])  # points seen past the rim: too few to be the surface
+    got = farthest_surface(np.concatenate([fruit, leak]), 0.015)
+    assert got[:40].sum() >= 20 and not got[40:].any()
 
 
 def test_database_cma_gate_and_one_to_one():
@@ -205,11 +254,12 @@ def test_pass_alignment_recovers_the_drift_and_merges_each_fruit_once():
     off = np.array([0.08, -0.05, 0.0])
     inst, passes = _two_pass_instances(off)
     owner = np.array([int(f[0] >= 100) for f in inst.frames])
-    offsets, support = pass_offsets(inst.positions, np.ones(len(inst), bool), owner, 0.154, 0.054)
+    offsets, support, votes = pass_offsets(inst.positions, np.ones(len(inst), bool), owner, 0.154, 0.054)
     np.testing.assert_allclose(offsets[1], -off, atol=0.004)
-    assert support[1] >= 35
+    assert support[1] >= 35 and votes[1, 0] == support[1] and votes[1, 1] >= support[1]
     res = finish(inst, 3, 0.154, 0.1, 3, passes, 0.054)
     assert res.count == 45  # 40 seen twice, 5 new
+    assert res.pass_alignment[0]["applied"] and res.pass_alignment[0]["agree"] == support[1]
     base = finish(inst, 3, 0.154, 0.1, 3)  # closest-first merge on the drifted positions
     assert base.count > res.count
     # a minority agreeing on a shift (localisation scatter, chance neighbours) moves nothing
@@ -221,8 +271,9 @@ def test_pass_alignment_recovers_the_drift_and_merges_each_fruit_once():
     u = rng.normal(size=(len(late) - 12, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     scatter[late[12:]] += -off + u * rng.uniform(0.06, 0.14, (len(late) - 12, 1))
-    off_minor, sup_minor = pass_offsets(scatter, np.ones(len(inst), bool), owner_minor, 0.154, 0.054)
+    off_minor, sup_minor, votes_minor = pass_offsets(scatter, np.ones(len(inst), bool), owner_minor, 0.154, 0.054)
     assert np.allclose(off_minor[1], 0) and sup_minor[1] == 0
+    assert 12 <= votes_minor[1, 0] < 0.5 * votes_minor[1, 1]  # the drift's 12 found, refused as a minority
     # without drift the alignment finds (almost) nothing to move and nothing changes
     inst0, _ = _two_pass_instances(np.zeros(3))
     assert finish(inst0, 3, 0.154, 0.1, 3, passes, 0.054).count == 45
