@@ -9,12 +9,14 @@ import pytest
 from fruittrack.fruit_size import (QUALITY_FEW_POINTS, QUALITY_OK, QUALITY_PARTIAL, center_behind_surface,
                                    circular_mean_hue_deg, fit_sphere_algebraic, fit_sphere_robust, hue_deg_of_rgb,
                                    measure_fruit, sphere_volume_m3)
+from fruittrack.config import MeasurementConfig
 from fruittrack.outputs import FruitTable, read_fruits_csv, read_labelled_ply, read_map_output
 
 from conftest import DATA, needs_shared
 
 CENTER = np.array([0.3, -0.2, 1.2])  # a fruit 1.2 m in front of a camera at the origin looking along +z
 CAMERA = np.zeros((1, 3))
+M = MeasurementConfig()  # the defaults
 
 
 def cap(radius_m: float, half_angle_deg: float, n: int, noise_m: float, seed: int = 0) -> np.ndarray:
@@ -34,11 +36,11 @@ def cap(radius_m: float, half_angle_deg: float, n: int, noise_m: float, seed: in
 def test_sphere_fit_recovers_the_radius_of_noisy_caps(half_angle_deg):
     # 4 cm radius, 1 mm noise (an RGB-D camera's at under a metre), a few hundred points
     pts = cap(0.04, half_angle_deg, 300, 0.001)
-    fit = fit_sphere_robust(pts)
+    fit = fit_sphere_robust(pts, M.huber_k, M.max_iterations)
     assert abs(fit.radius_m - 0.04) < 0.002, fit.radius_m
     assert np.linalg.norm(fit.center - CENTER) < 0.004
     assert fit.radius_std_m < 0.05 * fit.radius_m  # the cap constrains it: quality ok
-    size = measure_fruit(pts, CAMERA, fallback_diameter_m=0.05)
+    size = measure_fruit(pts, CAMERA, 0.05, M)
     assert size.quality == QUALITY_OK and abs(size.diameter_m - 0.08) < 0.004
 
 
@@ -47,7 +49,7 @@ def test_robust_fit_sets_stray_points_aside():
     # a leaf 2 cm in front of the fruit carries its label on 15 % of the points
     stray = pts[:30] + np.array([0.0, 0.0, -0.02])
     noisy = np.vstack([pts[30:], stray])
-    robust = fit_sphere_robust(noisy)
+    robust = fit_sphere_robust(noisy, M.huber_k, M.max_iterations)
     assert abs(robust.radius_m - 0.04) < 0.003, robust.radius_m
     _, r_lsq = fit_sphere_algebraic(noisy)
     assert abs(r_lsq - 0.04) > abs(robust.radius_m - 0.04)  # least squares alone is pulled away
@@ -55,29 +57,29 @@ def test_robust_fit_sets_stray_points_aside():
 
 def test_small_or_flat_caps_are_flagged_and_keep_the_fallback():
     few = cap(0.04, 60, 8, 0.001)
-    assert measure_fruit(few, CAMERA, 0.07) == measure_fruit(few, CAMERA, 0.07)
-    s = measure_fruit(few, CAMERA, 0.07)
+    assert measure_fruit(few, CAMERA, 0.07, M) == measure_fruit(few, CAMERA, 0.07, M)
+    s = measure_fruit(few, CAMERA, 0.07, M)
     assert (s.quality, s.diameter_m, s.fit) == (QUALITY_FEW_POINTS, 0.07, None)
     # 20 degree caps with 2 mm noise: their sagitta (2.4 mm) is the noise's, the radius is hardly constrained
     for seed in range(3):
-        flat = measure_fruit(cap(0.04, 20, 200, 0.002, seed), CAMERA, 0.07)
+        flat = measure_fruit(cap(0.04, 20, 200, 0.002, seed), CAMERA, 0.07, M)
         assert flat.quality == QUALITY_PARTIAL and flat.diameter_m == 0.07 and flat.fit is not None
     # coplanar points (a leaf labelled as the fruit): no sphere
     rng = np.random.default_rng(2)
     plane = np.column_stack([rng.uniform(0, 0.05, (50, 2)), np.full(50, 1.0)])
     with pytest.raises(ValueError, match="coplanar"):
         fit_sphere_algebraic(plane)
-    assert measure_fruit(plane, CAMERA, 0.07).quality == QUALITY_PARTIAL
+    assert measure_fruit(plane, CAMERA, 0.07, M).quality == QUALITY_PARTIAL
 
 
 def test_center_must_lie_behind_the_surface_seen():
     pts = cap(0.04, 60, 200, 0.0005)
-    fit = fit_sphere_robust(pts)
+    fit = fit_sphere_robust(pts, M.huber_k, M.max_iterations)
     assert center_behind_surface(fit, pts, CAMERA)
     # the same cap "seen" from behind the fruit: a concave surface to that camera, refused
     behind = (2 * CENTER)[None]
     assert not center_behind_surface(fit, pts, behind)
-    assert measure_fruit(pts, behind, 0.07).quality == QUALITY_PARTIAL
+    assert measure_fruit(pts, behind, 0.07, M).quality == QUALITY_PARTIAL
 
 
 def test_volume_and_circular_hue():

@@ -37,8 +37,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .config import MeasurementConfig
 
 QUALITY_OK, QUALITY_PARTIAL, QUALITY_FEW_POINTS = "ok", "partial", "few_points"
 QUALITIES = (QUALITY_OK, QUALITY_PARTIAL, QUALITY_FEW_POINTS)
@@ -94,10 +98,11 @@ def _huber(x: np.ndarray, k: float) -> np.ndarray:
     return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
 
 
-def fit_sphere_robust(points: np.ndarray, huber_k: float = 1.345, max_iterations: int = 30,
+def fit_sphere_robust(points: np.ndarray, huber_k: float, max_iterations: int,
                       min_scale_m: float = 1e-4) -> SphereFit:
     """Sphere through surface ``points (N,3)``, N >= 4: :func:`fit_sphere_algebraic`, then Huber-weighted
-    Gauss-Newton on the geometric residuals ``|p - c| - r`` (module docstring, step 2). ``min_scale_m``: floor of
+    Gauss-Newton on the geometric residuals ``|p - c| - r`` (module docstring, step 2; ``huber_k`` and
+    ``max_iterations`` as in ``cfg.measurement``). ``min_scale_m``: floor of
     the residual scale (noise-free points would otherwise give infinite weights). Raises ValueError on degenerate
     points."""
     p = np.asarray(points, np.float64).reshape(-1, 3)
@@ -151,19 +156,19 @@ def center_behind_surface(fit: SphereFit, points: np.ndarray, view_centers: np.n
     return bool((np.linalg.norm(fit.center - v, axis=1) > np.linalg.norm(s - v, axis=1)).all())
 
 
-def measure_fruit(points: np.ndarray, view_centers: np.ndarray, fallback_diameter_m: float, min_points: int = 12,
-                  max_radius_rel_std: float = 0.05, huber_k: float = 1.345, max_iterations: int = 30) -> FruitSize:
+def measure_fruit(points: np.ndarray, view_centers: np.ndarray, fallback_diameter_m: float,
+                  m: "MeasurementConfig") -> FruitSize:
     """Size of one fruit from its own surface points ``(N,3)`` (world frame) and the camera positions that saw
-    it ``(V,3)``: the sphere fit's diameter when it passes the checks of the module docstring (quality ok), else
-    ``fallback_diameter_m`` flagged ``partial`` or ``few_points``."""
+    it ``(V,3)``, with the settings ``m`` (``cfg.measurement``): the sphere fit's diameter when it passes the checks
+    of the module docstring (quality ok), else ``fallback_diameter_m`` flagged ``partial`` or ``few_points``."""
     p = np.asarray(points, np.float64).reshape(-1, 3)
-    if len(p) < max(min_points, 5):
+    if len(p) < max(m.min_points, 5):
         return FruitSize(float(fallback_diameter_m), QUALITY_FEW_POINTS, None)
     try:
-        fit = fit_sphere_robust(p, huber_k, max_iterations)
+        fit = fit_sphere_robust(p, m.huber_k, m.max_iterations)
     except ValueError:
         return FruitSize(float(fallback_diameter_m), QUALITY_PARTIAL, None)
-    ok = fit.radius_std_m <= max_radius_rel_std * fit.radius_m and center_behind_surface(fit, p, view_centers)
+    ok = fit.radius_std_m <= m.max_radius_rel_std * fit.radius_m and center_behind_surface(fit, p, view_centers)
     if not ok:
         return FruitSize(float(fallback_diameter_m), QUALITY_PARTIAL, fit)
     return FruitSize(2.0 * fit.radius_m, QUALITY_OK, fit)

@@ -8,17 +8,17 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from .config import Config, dump_yaml, resolve
 from .errors import AlignmentError
+from .fruit_size import circular_mean_hue_deg, group_by_label, measure_fruit, sphere_volume_m3
 from .geometry import transform
 from .io import Sequence, atomic_output_dir, read_label_png, write_label_png
 from .mapping import apply_lut
-from .fruit_size import group_by_label
 from .outputs import FruitTable, MapProducts, read_map_output, write_labelled_ply, write_map_products
 from .session import (IcpPoses, Progress, SessionRun, StageTimer, frame_points, icp_input, make_pose_source,
                       observe_frame, run_session)
@@ -87,8 +87,6 @@ def finish_session(run: SessionRun, tracker: Tracker, seq: Sequence, masks_out: 
 def track_diameters(run: SessionRun, tracks: list, T_base_from_cam: np.ndarray, m) -> dict[int, float]:
     """Track id -> diameter measured as ``fruits.csv`` measures a fruit (:func:`measure_fruits` on the track's
     own map points, which carry its id until the final assignment relabels them)."""
-    from .fruit_size import group_by_label
-
     table = FruitTable.from_fruits(tracks)
     points, colors, labels = run.voxel_map.extract()
     measured = measure_fruits(table, points, colors, group_by_label(labels, table.ids),
@@ -142,15 +140,10 @@ def measure_fruits(fruits: FruitTable, points: np.ndarray, colors: np.ndarray, m
     each fruit's sphere fit to its own map points ``points[members[k]]`` seen from the camera positions of the
     frames that saw it (``T_world_from_cam (F,4,4)``), the silhouette diameter where the fit is not trusted, the
     sphere's volume, the number of views and the circular mean hue of its points."""
-    from dataclasses import replace
-
-    from .fruit_size import circular_mean_hue_deg, measure_fruit, sphere_volume_m3
-
     diam, quality, hue, views = [], [], [], []
     for k, idx in enumerate(members):
         frames = fruits.view_frames[k] if fruits.view_frames is not None else np.zeros(0, np.int64)
-        size = measure_fruit(points[idx], T_world_from_cam[frames, :3, 3], float(fruits.diameter_m[k]),
-                             m.min_points, m.max_radius_rel_std, m.huber_k, m.max_iterations)
+        size = measure_fruit(points[idx], T_world_from_cam[frames, :3, 3], float(fruits.diameter_m[k]), m)
         diam.append(size.diameter_m)
         quality.append(size.quality)
         hue.append(circular_mean_hue_deg(colors[idx]))
