@@ -101,3 +101,12 @@ def test_quantize_command_writes_a_loadable_model_and_refuses_bad_input(tmp_path
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "none.onnx" in err[0] and not (tmp_path / "x.onnx").exists()
     assert not list(Path(tmp_path).glob(".*tmp*"))  # no temporary file left behind
+
+
+@needs_model
+def test_quantize_command_names_a_bad_calibration_sequence(tmp_path, capsys):
+    out = tmp_path / "int8.onnx"
+    assert main(["quantize", str(MODEL), "--calib", str(tmp_path / "no_such_seq"), "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no_such_seq" in err[0] and "Traceback" not in err[0]
+    assert not out.exists() and not list(Path(tmp_path).glob(".*tmp*"))

@@ -239,7 +239,7 @@ def quantize_model(model_path: Path, out: Path, calib_rgb: Iterable[np.ndarray],
     fp32 = YoloOnnxSegmenter(model_path, onnx_cfg)
     frames = list(calib_rgb)
     if not frames:
-        raise ConfigError("no calibration frames: the --calib sequence is empty")
+        raise ConfigError(f"{model_path}: no calibration frames given; expected at least one RGB frame")
     sizes = []
     for rgb in frames:
         det = fp32(rgb)
@@ -287,8 +287,11 @@ def quantize_sequence(model_path: Path, calib_dir: Path, out: Path, cfg) -> Quan
     """:func:`quantize_model` with ``cfg.quantize.calibration_frames`` frames of the recording ``calib_dir`` (any
     format ``fruittrack map`` reads) and the thresholds of ``cfg.segmentation.onnx``."""
     from ...dataloaders import open_from_config
+    from ...errors import InputError
 
     seq = open_from_config(Path(calib_dir), cfg)
+    if len(seq) == 0:
+        raise InputError(calib_dir, "no frames; expected a recording with frames to calibrate on")
     idx = calibration_indices(len(seq), cfg.quantize.calibration_frames)
     return quantize_model(Path(model_path), Path(out), (seq.read_rgb(int(i)) for i in idx), cfg.quantize,
                           cfg.segmentation.onnx)
