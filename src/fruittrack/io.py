@@ -141,11 +141,16 @@ def encode_png(img: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def write_png(path: Path, img: np.ndarray) -> None:
-    """PNG writer; uint8 (H,W,3) arrays are taken as RGB."""
+def write_png(path: Path, img: np.ndarray, atomic: bool = False) -> None:
+    """PNG writer; uint8 (H,W,3) arrays are taken as RGB. ``atomic``: through a temporary name (for a folder that
+    is written in place, not staged by :func:`atomic_output_dir`)."""
     if img.ndim == 3:
         img = img[:, :, ::-1]
-    Path(path).write_bytes(encode_png(np.ascontiguousarray(img)))
+    data = encode_png(np.ascontiguousarray(img))
+    if atomic:
+        write_bytes_atomic(Path(path), data)
+    else:
+        Path(path).write_bytes(data)
 
 
 def write_label_png(path: Path, labels: np.ndarray) -> None:
@@ -441,10 +446,15 @@ def atomic_output_dir(out: str | Path, overwrite: bool = False) -> Iterator[Path
         raise
 
 
-def write_text_atomic(path: Path, text: str) -> None:
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temporary name beside ``path``, then rename: readers never see half a file."""
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
+    tmp.write_bytes(data)
     os.replace(tmp, path)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    write_bytes_atomic(path, text.encode())
 
 
 def read_csv_rows(path: str | Path, expected: str) -> list[dict]:

@@ -168,13 +168,17 @@ class BackgroundWriter:
                 self._pool.shutdown(wait=True, cancel_futures=True)
 
 
-def read_workers(n: int) -> int:
-    """``dataset.read_workers``: ``n``, or one per core this process may run on when 0."""
+def usable_cpus() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one, as under taskset or a container's
+    cpuset)."""
     import os
 
-    if n > 0:
-        return n
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def read_workers(n: int) -> int:
+    """``dataset.read_workers``: ``n``, or one per core this process may run on when 0."""
+    return n if n > 0 else usable_cpus()
 
 
 # ------------------------------------------------------------------------------------------- points of a frame

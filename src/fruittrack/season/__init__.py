@@ -76,8 +76,9 @@ class SeasonResult:
 
 def default_workers(manifest: Manifest) -> int:
     """One worker process per CPU this process may use, and no more than there are rows (a row is a chain)."""
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(cpus, len(manifest.rows)))
+    from ..session import usable_cpus
+
+    return max(1, min(usable_cpus(), len(manifest.rows)))
 
 
 def step_specs(manifest: Manifest, out: Path) -> dict:
@@ -118,6 +119,7 @@ def _prepare_out(out: Path, manifest: Manifest) -> None:
     """OUT is reused from run to run (that is what resumes), so it must be a season folder fruittrack wrote (or
     new), and touch neither the manifest nor any recording."""
     from ..errors import OutputError
+    from ..io import write_text_atomic
     from ..safety import MARKER, MARKER_TEXT, check_output_location, is_fruittrack_output
 
     check_output_location(out, [("the manifest", manifest.path)] + [
@@ -126,7 +128,7 @@ def _prepare_out(out: Path, manifest: Manifest) -> None:
         raise OutputError(f"{out}: exists and is not a fruittrack season folder (no {MARKER}); choose another "
                           "output folder")
     out.mkdir(parents=True, exist_ok=True)
-    (out / MARKER).write_text(MARKER_TEXT)
+    write_text_atomic(out / MARKER, MARKER_TEXT)
 
 
 def _run_here(specs: dict, cfg, progress: Progress) -> list:
@@ -203,11 +205,12 @@ def _write_products(out: Path, manifest: Manifest, records: list) -> None:
         rows[row] = row_lines(visits)
         dates_of[row] = [s.date for s in sessions]
         (out / "rows" / row).mkdir(parents=True, exist_ok=True)
-        write_png(out / "rows" / row / "growth.png", growth_picture(rows[row], dates_of[row], f"row {row}"))
+        write_png(out / "rows" / row / "growth.png", growth_picture(rows[row], dates_of[row], f"row {row}"),
+                  atomic=True)
     write_text_atomic(out / "season.csv", table_csv([ln for lines in rows.values() for ln in lines],
                                                     list(manifest.rows)))
     write_text_atomic(out / "steps.csv", _steps_csv(records))
-    write_png(out / "growth_summary.png", summary_picture(rows, dates_of))
+    write_png(out / "growth_summary.png", summary_picture(rows, dates_of), atomic=True)
     write_text_atomic(out / "report.html", report_html(f"Season {manifest.path.stem}", records, rows, dates_of,
                                                        lambda p: os.path.relpath(out / p, out)))
 
