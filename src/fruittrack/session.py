@@ -351,24 +351,14 @@ def observe_frame(det, frame, T_world_from_base: np.ndarray, i: int, cam, cfg: C
                              d.depth_max_m, cfg.tracking.centroid, frame.rgb)
 
 
-def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker: Tracker, poses: PoseSource,
-                reference=None, progress: Progress = None) -> SessionRun:
-    """Per frame: segment, estimate the pose (Sec. III-A), observe the fruits and give them ids (Sec. III-B),
-    integrate into the voxel map (Sec. III-C) and write the frame's id mask.
-
-    ``reference``: a :class:`~fruittrack.registration.ReferenceTracker` that turns each pose into the reference's
-    world frame (a later session, Sec. III-D), from the points the pose source registered.
-    """
+def segmented_frames(seq: Sequence, cfg: Config, timer: StageTimer):
+    """``(frame, detections)`` of every frame in order: read (with the configured depth noise) and segmented
+    ahead on background threads (``dataset.prefetch_frames``, ``dataset.read_workers``; the results do not depend
+    on them). A generator: close it to stop the threads."""
     from .segmentation import make_segmenter
 
-    d, cam = cfg.dataset, seq.camera
+    d = cfg.dataset
     segmenter = make_segmenter(cfg.segmentation, seq)
-    vmap = VoxelLabelMap(cfg.mapping.voxel_size_m)
-    timer = StageTimer()
-    T_all, frame_ids = [], []
-    masks_out.mkdir(parents=True, exist_ok=True)
-    n = len(seq)
-    t_start = time.perf_counter()
 
     def read(i: int):
         with timer("read"):
@@ -381,17 +371,36 @@ def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker: Tracker, p
         with timer("segmentation"):
             return frame, segmenter(frame)
 
-    def write(path: Path, labels_img: np.ndarray) -> None:
-        with timer("write"):
-            write_label_png(path, labels_img)
-
     # A segmenter without state that is just more decoding (the masks folder) runs in the read pool; any other
     # (the onnx model uses the cores itself, the emulator keeps per-fruit state) sees the frames in order on its
     # own thread.
     parallel = bool(getattr(segmenter, "thread_safe", False))
-    frames = prefetched((lambda i: segment(read(i))) if parallel else read, n, d.prefetch_frames, timer,
-                        read_workers(d.read_workers), None if parallel else segment)
-    writer = BackgroundWriter(d.prefetch_frames)
+    return prefetched((lambda i: segment(read(i))) if parallel else read, len(seq), d.prefetch_frames, timer,
+                      read_workers(d.read_workers), None if parallel else segment)
+
+
+def run_session(seq: Sequence, masks_out: Path, cfg: Config, tracker: Tracker, poses: PoseSource,
+                reference=None, progress: Progress = None) -> SessionRun:
+    """Per frame: segment, estimate the pose (Sec. III-A), observe the fruits and give them ids (Sec. III-B),
+    integrate into the voxel map (Sec. III-C) and write the frame's id mask.
+
+    ``reference``: a :class:`~fruittrack.registration.ReferenceTracker` that turns each pose into the reference's
+    world frame (a later session, Sec. III-D), from the points the pose source registered.
+    """
+    cam = seq.camera
+    vmap = VoxelLabelMap(cfg.mapping.voxel_size_m)
+    timer = StageTimer()
+    T_all, frame_ids = [], []
+    masks_out.mkdir(parents=True, exist_ok=True)
+    n = len(seq)
+    t_start = time.perf_counter()
+
+    def write(path: Path, labels_img: np.ndarray) -> None:
+        with timer("write"):
+            write_label_png(path, labels_img)
+
+    frames = segmented_frames(seq, cfg, timer)
+    writer = BackgroundWriter(cfg.dataset.prefetch_frames)
     done = False
     try:
         for i, (frame, det) in enumerate(frames):
