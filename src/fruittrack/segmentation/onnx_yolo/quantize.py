@@ -164,28 +164,18 @@ def decode_tail(model) -> list[str]:
         a = numpy_helper.to_array(w)  # the DFL's 1x1 convolution holds the bin indices 0..15: a fixed expectation
         return not (a.shape[0] == 1 and np.array_equal(a.ravel(), np.arange(a.size)))
 
-    consumers: dict[str, list] = {}
-    for node in model.graph.node:
+    nodes = list(model.graph.node)
+    conv = [real_conv(n) for n in nodes]
+    consumers: dict[str, list[int]] = {}
+    for k, node in enumerate(nodes):
         for name in node.input:
-            consumers.setdefault(name, []).append(node)
-    feeds_conv: dict[str, bool] = {}
-
-    def reaches_conv(node) -> bool:  # some path from this node's outputs passes a real convolution
-        if node.name in feeds_conv:
-            return feeds_conv[node.name]
-        feeds_conv[node.name] = False  # a graph is acyclic; this only guards the recursion
-        found = any(real_conv(c) or reaches_conv(c) for out in node.output for c in consumers.get(out, []))
-        feeds_conv[node.name] = found
-        return found
-
-    import sys
-
-    limit = sys.getrecursionlimit()
-    sys.setrecursionlimit(max(limit, 10 * len(model.graph.node)))
-    try:
-        return [n.name for n in model.graph.node if not real_conv(n) and not reaches_conv(n)]
-    finally:
-        sys.setrecursionlimit(limit)
+            consumers.setdefault(name, []).append(k)
+    # Whether some path from a node's outputs passes a real convolution, from the outputs back: ONNX lists the
+    # nodes in topological order, so every consumer of a node is decided before the node itself.
+    reaches_conv = [False] * len(nodes)
+    for k in reversed(range(len(nodes))):
+        reaches_conv[k] = any(conv[c] or reaches_conv[c] for out in nodes[k].output for c in consumers.get(out, []))
+    return [n.name for n, c, r in zip(nodes, conv, reaches_conv) if not c and not r]
 
 
 class _Calibration:
