@@ -72,6 +72,15 @@ def test_small_or_flat_caps_are_flagged_and_keep_the_fallback():
     assert measure_fruit(plane, CAMERA, 0.07, M).quality == QUALITY_PARTIAL
 
 
+def test_min_points_below_a_determined_fit_is_a_config_error():
+    from fruittrack.config import load_config
+    from fruittrack.errors import ConfigError
+
+    assert load_config(None, ["measurement.min_points=5"]).measurement.min_points == 5
+    with pytest.raises(ConfigError, match="min_points"):
+        load_config(None, ["measurement.min_points=4"])
+
+
 def test_center_must_lie_behind_the_surface_seen():
     pts = cap(0.04, 60, 200, 0.0005)
     fit = fit_sphere_robust(pts, M.huber_k, M.max_iterations)

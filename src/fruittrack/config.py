@@ -280,8 +280,9 @@ class MeasurementConfig:
     silhouette estimate and its ``quality`` column says why."""
 
     # Fewest map points (voxels of mapping.voxel_size_m) for a sphere fit: 4 parameters, and several points per
-    # parameter before a robust fit can set outliers aside. Fewer: quality few_points.
-    min_points: PosInt = 12
+    # parameter before a robust fit can set outliers aside. Fewer: quality few_points. At least 5: the radius's
+    # standard error needs a residual degree of freedom beyond the 4 parameters.
+    min_points: Annotated[int, Range(5, None)] = 12
     # Largest standard error of the fitted radius, as a fraction of it, for quality ok (else partial): 0.05 keeps
     # the 2-sigma interval within the 10 % a grower reads as a size class. Raise it to accept flatter caps.
     max_radius_rel_std: Pos = 0.05

@@ -162,7 +162,7 @@ def measure_fruit(points: np.ndarray, view_centers: np.ndarray, fallback_diamete
     it ``(V,3)``, with the settings ``m`` (``cfg.measurement``): the sphere fit's diameter when it passes the checks
     of the module docstring (quality ok), else ``fallback_diameter_m`` flagged ``partial`` or ``few_points``."""
     p = np.asarray(points, np.float64).reshape(-1, 3)
-    if len(p) < max(m.min_points, 5):
+    if len(p) < m.min_points:
         return FruitSize(float(fallback_diameter_m), QUALITY_FEW_POINTS, None)
     try:
         fit = fit_sphere_robust(p, m.huber_k, m.max_iterations)
