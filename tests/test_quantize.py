@@ -110,3 +110,12 @@ def test_quantize_command_names_a_bad_calibration_sequence(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no_such_seq" in err[0] and "Traceback" not in err[0]
     assert not out.exists() and not list(Path(tmp_path).glob(".*tmp*"))
+
+
+@needs_model
+def test_quantize_command_says_fp32_for_method_none(tmp_path, capsys):
+    out = tmp_path / "fp32.onnx"
+    assert main(["quantize", str(MODEL), "--calib", str(ORCHARD), "--out", str(out), "--set",
+                 "quantize.method=none"]) == 0
+    assert "(FP32, input 640x640, 1 calibration frames" in capsys.readouterr().out
+    assert onnx.load(str(out)).graph.input[0].type.tensor_type.shape.dim[2].dim_value == 640

@@ -259,7 +259,8 @@ def quantize_cmd(model: Path, calib: Path, out: Path, overwrite: bool, cfg) -> N
             raise click.UsageError(f"--out {out} is {what}; write the quantised model to a new file")
     rep = quantize_sequence(model, calib, out, cfg)
     fruit = f"{rep.smallest_fruit_px:.0f} px" if rep.smallest_fruit_px else "none found"
-    click.echo(f"wrote {rep.out} ({rep.method} INT8, input {rep.input_hw[1]}x{rep.input_hw[0]}, "
+    kind = "FP32" if rep.method == "none" else f"{rep.method} INT8"
+    click.echo(f"wrote {rep.out} ({kind}, input {rep.input_hw[1]}x{rep.input_hw[0]}, "
                f"{rep.calibration_frames} calibration frames, smallest fruit {fruit})")
 
 
