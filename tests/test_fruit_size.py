@@ -127,7 +127,7 @@ def test_fruits_csv_round_trip_and_old_files(tmp_path):
     bad.write_text(path.read_text().replace(",ok,", ",great,"))
     from fruittrack.errors import InputError
 
-    with pytest.raises(InputError, match="bad.csv"):
+    with pytest.raises(InputError, match="bad.csv: quality 'great'; expected one of ok, partial, few_points"):
         read_fruits_csv(bad)
 
 

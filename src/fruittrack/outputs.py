@@ -117,22 +117,23 @@ def read_fruits_csv(path: Path) -> FruitTable:
             np.array([int(r["first_frame"]) for r in rows], np.int64),
             np.array([int(r["last_frame"]) for r in rows], np.int64),
             np.array([float(r["diameter_m"]) for r in rows]),
-            **_read_measurement(rows, header),
+            **_read_measurement(path, rows, header),
         )
     except (KeyError, ValueError, TypeError):
         raise InputError(path, f"expected a CSV with header {','.join(FRUITS_HEADER)}"
                                f"[,{','.join(MEASUREMENT_HEADER)}]") from None
 
 
-def _read_measurement(rows: list, header: list) -> dict:
+def _read_measurement(path: Path, rows: list, header: list) -> dict:
     """The measurement columns of a fruits.csv that has them all (FruitTable fields), else nothing."""
     if any(h not in header for h in MEASUREMENT_HEADER):
         return {}
     from .fruit_size import QUALITIES
 
     quality = np.array([r["quality"] for r in rows], dtype=str)
-    if not np.isin(quality, QUALITIES).all():
-        raise ValueError("unknown quality")
+    unknown = [q for q in quality.tolist() if q not in QUALITIES]
+    if unknown:
+        raise InputError(path, f"quality {unknown[0]!r}; expected one of {', '.join(QUALITIES)}")
     return {"volume_m3": np.array([float(r["volume_m3"]) for r in rows]),
             "n_views": np.array([int(r["n_views"]) for r in rows], np.int64), "quality": quality,
             "hue_mean_deg": np.array([float(r["hue_deg"]) for r in rows])}
