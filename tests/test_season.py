@@ -85,6 +85,8 @@ def test_one_and_two_workers_give_identical_tables(runs):
             name = "fruits.csv" if k == 0 else "associations.csv"
             assert ((runs["a"] / "rows" / row / f"s{k}" / name).read_bytes()
                     == (runs["b"] / "rows" / row / f"s{k}" / name).read_bytes())
+    for out in (runs["a"], runs["b"]):  # every file written under its own name: no temporary left behind
+        assert (out / "growth_summary.png").is_file() and not [p for p in out.rglob(".*") if ".tmp" in p.name]
 
 
 @pytest.mark.slow
