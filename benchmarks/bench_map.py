@@ -95,7 +95,7 @@ def main() -> None:
                     help="more settings for every run (e.g. dataset.read_workers=1 for an A/B comparison)")
     args = ap.parse_args()
 
-    from fruittrack.session import read_workers
+    from fruittrack.session import usable_cpus
 
     seq = simulated_session(f"bench_map_{args.frames}", args.frames)[0]
     rows = []
@@ -120,7 +120,7 @@ def main() -> None:
                 total = 1000.0 * res.seconds / max(res.frames, 1)
                 # No schedule beats the run's CPU work spread over every core; on a loaded machine the ratio of
                 # the CPU times is the steadier figure: the least wall / floor ratio an idle machine could give.
-                cpu_bound = run_cpu / read_workers(0)
+                cpu_bound = run_cpu / usable_cpus()
                 excl = sum(serial.stage_ms.get(k, 0.0) for k in CPU_STAGES)
                 # One thread: its CPU time is steadier than wall time on a loaded machine. The core's share of it
                 # is taken as its share of the wall time.
@@ -146,7 +146,7 @@ def main() -> None:
                       f"fps: {stages}); wall {wall:.2f} s = {row['wall_over_floor']:.2f}x the decode floor "
                       f"{floor:.2f} s (loop {row['loop_over_floor']:.2f}x); CPU {run_cpu:.2f} s = "
                       f"{row['cpu_over_floor_cpu']:.2f}x the floor's {floor_cpu:.2f} s CPU (over "
-                      f"{read_workers(0)} cores at best {cpu_bound:.2f} s); peak RSS {row['peak_rss_mb']} MB; "
+                      f"{usable_cpus()} cores at best {cpu_bound:.2f} s); peak RSS {row['peak_rss_mb']} MB; "
                       f"load {row['load_average_1min']}", flush=True)
                 if prof is not None:
                     print(profile_text(prof))
