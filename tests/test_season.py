@@ -211,7 +211,8 @@ def _chromium() -> str | None:
 @pytest.mark.skipif(_chromium() is None, reason="no chromium binary found (scripts/setup.sh installs Debian's "
                                                 "chromium; or set FRUITTRACK_CHROMIUM)")
 def test_report_opens_in_headless_chromium_with_every_row_and_picture(runs):
-    from playwright.sync_api import sync_playwright
+    sync_playwright = pytest.importorskip("playwright.sync_api", reason="playwright (the test extra) drives "
+                                          "chromium").sync_playwright
 
     report = runs["a"] / "report.html"
     assert "http" not in report.read_text()  # relative links only: no server, nothing fetched
