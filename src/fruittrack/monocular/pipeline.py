@@ -92,10 +92,7 @@ def run_track_video(seq: Path, out: Path, cfg: Config, overwrite: bool = False,
                     progress: Optional[Callable[[int, int], None]] = None, det_path: Optional[Path] = None,
                     params: Optional[Path] = None):
     """``fruittrack track-video``: see the package docstring. Returns the pipeline's RunResult."""
-    import cv2
-
     from ..pipeline import RunResult, StageTimer
-    from .loop import WindowedSfM
     from .mot_io import ColourFrames
 
     m = cfg.monocular
@@ -109,58 +106,13 @@ def run_track_video(seq: Path, out: Path, cfg: Config, overwrite: bool = False,
     cam = frames.camera
     n = len(frames)
     t0 = time.perf_counter()
-    track_rows: list = []  # (frame, id, box, score)
-    pick = n // 2
-    picture_rgb = None
-    sfm_state = None
-    result = None
+    pick = n // 2  # the frame of tracks.png
     if m.method == "sfm":
-        sfm_state = WindowedSfM(cam.K, cam.width, cam.height, make_point_tracker(m), loop_params(cfg))
-        sfm_state.timer = timer
-        buf: list = []
-        for i, stem, rgb in _timed_frames(frames, timer):
-            with timer("detection"):
-                b, s = boxes_src(i, rgb)
-            with timer("read"):
-                gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-            if i == pick:
-                picture_rgb = rgb
-            buf.append((i, gray, b, s))
-            if len(buf) == m.window_frames or i == n - 1:
-                if len(buf) >= 2 or not sfm_state.windows:
-                    sfm_state.process_window([x[0] for x in buf], [x[1] for x in buf], [x[2] for x in buf],
-                                             [x[3] for x in buf])
-                buf = [buf[-1]]
-            if progress is not None:
-                progress(i + 1, n)
-        result = sfm_state.finish()
-        for lm in result.fruits:
-            for f, b in lm.boxes.items():
-                track_rows.append((f, lm.id, b, lm.scores.get(f, 1.0)))
-        fruit_count = len(result.fruits)
+        result, sfm_state, track_rows, fruit_count, picture_rgb = _track_sfm(frames, boxes_src, cfg, timer, pick,
+                                                                             progress)
     else:
-        from ..instances import FrameObservations
-        from ..tracking import PreviousFrameTracker
-
-        tracker = PreviousFrameTracker(m.method, cfg.tracking.gate_px, cfg.tracking.min_iou, cfg.tracking.update)
-        per_id: dict = {}
-        for i, stem, rgb in _timed_frames(frames, timer):
-            with timer("detection"):
-                b, s = boxes_src(i, rgb)
-            if i == pick:
-                picture_rgb = rgb
-            with timer("association"):
-                k = len(b)
-                obs = FrameObservations(i, np.zeros((k, 3)), np.asarray(b, np.float64).reshape(-1, 4),
-                                        np.zeros((k, 0, 0), bool), np.full(k, np.nan), np.zeros(k, bool))
-                ids = tracker.step(obs)
-                for j, tid in enumerate(ids):
-                    per_id.setdefault(int(tid), []).append((i, int(tid), b[j], float(s[j])))
-            if progress is not None:
-                progress(i + 1, n)
-        kept = {tid: rows for tid, rows in per_id.items() if len(rows) >= m.min_frames_per_fruit}
-        track_rows = [r for rows in kept.values() for r in rows]
-        fruit_count = len(kept)
+        result = sfm_state = None
+        track_rows, fruit_count, picture_rgb = _track_2d(frames, boxes_src, cfg, timer, pick, progress)
     track_rows.sort(key=lambda r: (r[0], r[1]))
 
     scale = 1.0
@@ -183,6 +135,67 @@ def run_track_video(seq: Path, out: Path, cfg: Config, overwrite: bool = False,
         res = RunResult(out, n, fruit_count, seconds, timer.ms_per_frame(n), 0, extra)
         (stage / "summary.json").write_text(json.dumps(res.summary(), indent=2) + "\n")
     return res
+
+
+def _track_sfm(frames, boxes_src, cfg: Config, timer, pick: int, progress):
+    """The method's loop (:class:`~fruittrack.monocular.loop.WindowedSfM`) over windows of
+    ``monocular.window_frames`` frames, consecutive windows sharing one frame: ``(result, the loop's state, track
+    rows (frame, id, box, score), fruit count, the RGB of frame pick)``."""
+    import cv2
+
+    from .loop import WindowedSfM
+
+    m, cam, n = cfg.monocular, frames.camera, len(frames)
+    sfm_state = WindowedSfM(cam.K, cam.width, cam.height, make_point_tracker(m), loop_params(cfg))
+    sfm_state.timer = timer
+    picture_rgb = None
+    buf: list = []
+    for i, stem, rgb in _timed_frames(frames, timer):
+        with timer("detection"):
+            b, s = boxes_src(i, rgb)
+        with timer("read"):
+            gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        if i == pick:
+            picture_rgb = rgb
+        buf.append((i, gray, b, s))
+        if len(buf) == m.window_frames or i == n - 1:
+            if len(buf) >= 2 or not sfm_state.windows:
+                sfm_state.process_window([x[0] for x in buf], [x[1] for x in buf], [x[2] for x in buf],
+                                         [x[3] for x in buf])
+            buf = [buf[-1]]
+        if progress is not None:
+            progress(i + 1, n)
+    result = sfm_state.finish()
+    track_rows = [(f, lm.id, b, lm.scores.get(f, 1.0)) for lm in result.fruits for f, b in lm.boxes.items()]
+    return result, sfm_state, track_rows, len(result.fruits), picture_rgb
+
+
+def _track_2d(frames, boxes_src, cfg: Config, timer, pick: int, progress):
+    """A 2D baseline tracker (``monocular.method`` iou or centers2d) on the same boxes, with the same
+    ``min_frames_per_fruit`` filter: ``(track rows (frame, id, box, score), fruit count, the RGB of frame pick)``."""
+    from ..instances import FrameObservations
+    from ..tracking import PreviousFrameTracker
+
+    m, n = cfg.monocular, len(frames)
+    tracker = PreviousFrameTracker(m.method, cfg.tracking.gate_px, cfg.tracking.min_iou, cfg.tracking.update)
+    picture_rgb = None
+    per_id: dict = {}
+    for i, stem, rgb in _timed_frames(frames, timer):
+        with timer("detection"):
+            b, s = boxes_src(i, rgb)
+        if i == pick:
+            picture_rgb = rgb
+        with timer("association"):
+            k = len(b)
+            obs = FrameObservations(i, np.zeros((k, 3)), np.asarray(b, np.float64).reshape(-1, 4),
+                                    np.zeros((k, 0, 0), bool), np.full(k, np.nan), np.zeros(k, bool))
+            ids = tracker.step(obs)
+            for j, tid in enumerate(ids):
+                per_id.setdefault(int(tid), []).append((i, int(tid), b[j], float(s[j])))
+        if progress is not None:
+            progress(i + 1, n)
+    kept = {tid: rows for tid, rows in per_id.items() if len(rows) >= m.min_frames_per_fruit}
+    return [r for rows in kept.values() for r in rows], len(kept), picture_rgb
 
 
 def _timed_frames(frames, timer):
