@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from conftest import DATA, absent_reason
 
+from fruittrack.config import MonocularConfig
 from fruittrack.evaluation.trajectory import align_sim3
 from fruittrack.monocular import sfm
 from fruittrack.monocular.mot_io import format_mot, read_mot
@@ -164,6 +165,16 @@ def test_track_video_cli_on_a_simulated_row_with_gt_boxes(tmp_path):
     assert abs(c["pred_count"] - c["gt_count"]) <= max(2, 0.25 * c["gt_count"])
     t = m["trajectory"]
     assert t["alignment"] == "sim3" and t["ate_rmse_m"] < 0.03 * t["path_length_m"]
+    # the 2D baseline on the same boxes: its ids, each in at least min_frames_per_fruit boxes, are the fruits
+    base = tmp_path / "iou"
+    assert main(["-q", "track-video", str(seq), "--det", str(seq / "gt" / "gt.txt"), "--method", "iou", "--out",
+                 str(base)]) == 0
+    rows = read_mot(base / "tracks.txt")
+    ids, per_id = np.unique(rows.ids, return_counts=True)
+    assert len(ids) == json.loads((base / "summary.json").read_text())["fruits"] > 0
+    assert per_id.min() >= MonocularConfig().min_frames_per_fruit
+    assert main(["-q", "eval", str(seq), "--pred", str(base)]) == 0
+    assert json.loads((base / "eval" / "metrics.json").read_text())["mot"]["hota"]["HOTA"] > 0.6
 
 
 @pytest.mark.slow
