@@ -1,11 +1,20 @@
 """Inter-session association (fruittrack.association): the assignment rules and the associators."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from fruittrack.association import GreedyAssociator, HungarianAssociator, hungarian_gated
+from fruittrack.config import AssociationConfig, TrackingConfig
 
 from helpers import observations as obs
+
+T = TrackingConfig(gate_m=0.07)  # the intra-session gate of these cases (the inter-session one: the default 0.2345)
+
+
+def A(**settings) -> AssociationConfig:
+    return replace(AssociationConfig(), **settings)
 
 
 def test_hungarian_gated_minimises_cost_with_unpaired_penalty():
@@ -22,7 +31,7 @@ def test_inter_session_ids_reference_new_and_missing():
     ref_ids = np.array([1, 2, 5])
     ref_c = np.array([[0, 0, 0], [0.5, 0, 0], [2.0, 0, 0]])
     for mode in (HungarianAssociator, GreedyAssociator):
-        a = mode(ref_ids, ref_c, ref_gate_m=0.2345, gate_m=0.07)
+        a = mode(ref_ids, ref_c, A(), T)
         a.step(obs(0, [[0.1, 0, 0], [0.55, 0.05, 0]]))
         a.step(obs(1, [[0.11, 0, 0], [1.2, 0, 0]]))  # a new fruit far from all references
         a.step(obs(2, [[1.21, 0, 0]]))
@@ -54,7 +63,7 @@ def test_distance_ratio_leaves_a_fruit_with_a_close_rival_unmatched():
     assert distinct_pairs(cost[:1, :1], [(0, 0)], 0.5) == [(0, 0)]  # nothing to compare with
     ref_ids, ref_c = np.array([1, 2]), np.array([[0.0, 0, 0], [0.12, 0, 0]])
     for ratio, expect in ((1.0, {1: "matched"}), (0.7, {3: "new"})):
-        a = HungarianAssociator(ref_ids, ref_c, 0.2345, 0.07, max_distance_ratio=ratio)
+        a = HungarianAssociator(ref_ids, ref_c, A(max_distance_ratio=ratio), T)
         a.step(obs(0, [[0.05, 0, 0]]))  # 5 cm from fruit 1, 7 cm from fruit 2
         res = a.finish()
         assert res.status == expect and a.n_ambiguous == (ratio < 1)
@@ -70,14 +79,14 @@ def test_ripeness_hue_and_one_way_ripening_refuses_green_successor():
     ref_ids, ref_c = np.array([1]), np.array([[0.0, 0, 0]])
     red, green = np.array([[200.0, 20, 20]]), np.array([[40.0, 160, 40]])
     for cur_color, expect in ((red, "matched"), (green, "new")):
-        a = HungarianAssociator(ref_ids, ref_c, 0.2345, 0.07, ref_hue_deg=np.array([ripeness_hue_deg(red[0])]))
+        a = HungarianAssociator(ref_ids, ref_c, A(), T, ref_hue_deg=np.array([ripeness_hue_deg(red[0])]))
         o = obs(0, [[0.05, 0, 0]])
         o.colors_rgb = cur_color
         a.step(o)
         res = a.finish()
         assert list(res.status.values()) == [expect]
     # a green reference fruit may ripen to red
-    a = HungarianAssociator(ref_ids, ref_c, 0.2345, 0.07, ref_hue_deg=np.array([ripeness_hue_deg(green[0])]))
+    a = HungarianAssociator(ref_ids, ref_c, A(), T, ref_hue_deg=np.array([ripeness_hue_deg(green[0])]))
     o = obs(0, [[0.05, 0, 0]])
     o.colors_rgb = red
     a.step(o)
@@ -92,12 +101,12 @@ def test_size_rule_refuses_a_far_pair_whose_fruit_shrank_and_keeps_near_ones():
     cases = (([0.12, 0, 0], 0.03, "new"), ([0.12, 0, 0], 0.08, "matched"), ([0.04, 0, 0], 0.03, "matched"),
              ([0.12, 0, 0], float("nan"), "matched"))
     for centre, diameter, expect in cases:
-        a = HungarianAssociator(ref_ids, ref_c, 0.2345, 0.07, ref_diameter_m=ref_d, min_size_ratio=0.6)
+        a = HungarianAssociator(ref_ids, ref_c, A(min_size_ratio=0.6), T, ref_diameter_m=ref_d)
         assert a.wants_sizes
         a.step(obs(0, [centre]))
         (track,) = a.tracks()
         res = a.finish({track.id: diameter})
         assert list(res.status.values()) == [expect], (centre, diameter)
         assert res.n_shrunk == (expect == "new")
-    off = HungarianAssociator(ref_ids, ref_c, 0.2345, 0.07, ref_diameter_m=ref_d, min_size_ratio=0.0)
+    off = HungarianAssociator(ref_ids, ref_c, A(min_size_ratio=0.0), T, ref_diameter_m=ref_d)
     assert not off.wants_sizes

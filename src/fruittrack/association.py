@@ -24,12 +24,16 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .instances import FrameObservations
 from .tracking import (BoxRule, Centers3DTracker, SessionResult, Track, TrackBook, greedy_one_to_one, merge_fragments,
                        pairwise_distances)
+
+if TYPE_CHECKING:
+    from .config import AssociationConfig, TrackingConfig
 
 log = logging.getLogger(__name__)
 
@@ -104,13 +108,12 @@ class _ReferenceIds:
 class GreedyAssociator(_ReferenceIds):
     """The paper's per-frame rule (``final_assignment: greedy``; see the module docstring)."""
 
-    def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, ref_gate_m: float, gate_m: float,
-                 update: str = "overwrite"):
+    def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, a: "AssociationConfig", t: "TrackingConfig"):
         super().__init__(ref_ids)
-        self.ref_gate_m, self.gate_m = ref_gate_m, gate_m
+        self.ref_gate_m, self.gate_m = a.ref_gate_m, t.gate_m
         self._ref_db = np.asarray(ref_centroids, np.float64).reshape(-1, 3).copy()
-        self._ref_book = TrackBook(update)  # observations of reference fruits, keyed by reference id
-        self._new = TrackBook(update, first_id=self.first_new_id)
+        self._ref_book = TrackBook(t.update)  # observations of reference fruits, keyed by reference id
+        self._new = TrackBook(t.update, first_id=self.first_new_id)
 
     def step(self, obs: FrameObservations) -> np.ndarray:
         pairs = greedy_one_to_one(pairwise_distances(obs.centroids_world, self._ref_db), self.ref_gate_m)
@@ -131,29 +134,29 @@ class GreedyAssociator(_ReferenceIds):
 
 class HungarianAssociator(_ReferenceIds):
     """Whole tracks of the session assigned to reference fruits at its end (``final_assignment: hungarian``; see
-    the module docstring). ``merge``: fragments of one fruit share an id; ``adaptive``: the Tukey-fence gate
-    (:func:`adaptive_gate`); ``ref_hue_deg``: refuse pairs that went back towards green by more than
-    ``max_hue_regress_deg``; ``max_distance_ratio`` below 1: the ratio test (:func:`distinct_pairs`)."""
+    the module docstring), with the settings of ``cfg.association`` (``a``) and ``cfg.tracking`` (``t``):
+    ``merge_fragments``: fragments of one fruit share an id; ``adaptive_gate``: the Tukey-fence gate
+    (:func:`adaptive_gate`); ``ripening_order`` with ``ref_hue_deg``: refuse pairs that went back towards green by
+    more than ``max_hue_regress_deg``; ``max_distance_ratio`` below 1: the ratio test (:func:`distinct_pairs`);
+    ``min_size_ratio`` with ``ref_diameter_m``: the size rule (:attr:`wants_sizes`)."""
 
-    def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, ref_gate_m: float, gate_m: float,
-                 update: str = "overwrite", merge: bool = True, adaptive: bool = False, adaptive_min_pairs: int = 10,
-                 ref_hue_deg: np.ndarray | None = None, max_hue_regress_deg: float = 30.0,
-                 max_distance_ratio: float = 1.0, ref_diameter_m: np.ndarray | None = None,
-                 min_size_ratio: float = 0.0):
+    def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, a: "AssociationConfig", t: "TrackingConfig",
+                 ref_hue_deg: np.ndarray | None = None, ref_diameter_m: np.ndarray | None = None):
         super().__init__(ref_ids)
         self.ref_centroids = np.asarray(ref_centroids, np.float64).reshape(-1, 3)
-        self.ref_gate_m, self.gate_m = ref_gate_m, gate_m
-        self.merge = merge
-        self.adaptive, self.adaptive_min_pairs = adaptive, adaptive_min_pairs
-        self.gate_used_m = ref_gate_m
-        self.ref_hue_deg = None if ref_hue_deg is None else np.asarray(ref_hue_deg, np.float64)
-        self.max_hue_regress_deg = max_hue_regress_deg
-        self.max_distance_ratio = max_distance_ratio
+        self.ref_gate_m, self.gate_m = a.ref_gate_m, t.gate_m
+        self.merge = t.merge_fragments
+        self.adaptive, self.adaptive_min_pairs = a.adaptive_gate, a.adaptive_min_pairs
+        self.gate_used_m = a.ref_gate_m
+        self.ref_hue_deg = None if ref_hue_deg is None or not a.ripening_order else np.asarray(ref_hue_deg,
+                                                                                               np.float64)
+        self.max_hue_regress_deg = a.max_hue_regress_deg
+        self.max_distance_ratio = a.max_distance_ratio
         self.ref_diameter_m = None if ref_diameter_m is None else np.asarray(ref_diameter_m, np.float64)
-        self.min_size_ratio = min_size_ratio
+        self.min_size_ratio = a.min_size_ratio
         self.n_ambiguous = 0  # pairs left unmatched by the ratio test
         self.n_shrunk = 0  # pairs of the plain assignment refused because the later fruit is much smaller
-        self.session = Centers3DTracker(gate_m, update)
+        self.session = Centers3DTracker(t.gate_m, t.update)
 
     def step(self, obs: FrameObservations) -> np.ndarray:
         return self.session.step(obs)
@@ -304,10 +307,7 @@ def make_associator(cfg, ref) -> GreedyAssociator | HungarianAssociator | Inter2
         frames = read_reference_frames(ref.root, ref.poses, ref.stems)
         return Inter2DAssociator(t.method, frames, ref.fruits.ids, t.gate_px, t.min_iou, t.update)
     if a.final_assignment == "greedy":
-        return GreedyAssociator(ref.fruits.ids, ref.fruits.centroids, a.ref_gate_m, t.gate_m, t.update)
+        return GreedyAssociator(ref.fruits.ids, ref.fruits.centroids, a, t)
     if a.final_assignment != "hungarian":
         raise ValueError(f"unknown final assignment {a.final_assignment!r}")
-    return HungarianAssociator(ref.fruits.ids, ref.fruits.centroids, a.ref_gate_m, t.gate_m, t.update,
-                               t.merge_fragments, a.adaptive_gate, a.adaptive_min_pairs,
-                               ref.fruits.hue_deg if a.ripening_order else None, a.max_hue_regress_deg,
-                               a.max_distance_ratio, ref.fruits.diameter_m, a.min_size_ratio)
+    return HungarianAssociator(ref.fruits.ids, ref.fruits.centroids, a, t, ref.fruits.hue_deg, ref.fruits.diameter_m)
