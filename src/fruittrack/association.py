@@ -273,7 +273,7 @@ class Inter2DAssociator(_ReferenceIds):
     by the same rule against the previous frame, else a new id above every reference id."""
 
     def __init__(self, method: str, ref_frames: ReferenceFrames, ref_ids: np.ndarray, gate_px: float,
-                 min_iou: float, update: str = "overwrite"):
+                 min_iou: float, update: str):
         super().__init__(ref_ids)
         self.rule = BoxRule(method, gate_px, min_iou)
         self.ref = ref_frames
