@@ -85,6 +85,8 @@ def test_one_and_two_workers_give_identical_tables(runs):
             name = "fruits.csv" if k == 0 else "associations.csv"
             assert ((runs["a"] / "rows" / row / f"s{k}" / name).read_bytes()
                     == (runs["b"] / "rows" / row / f"s{k}" / name).read_bytes())
+    for out in (runs["a"], runs["b"]):  # every file written under its own name: no temporary left behind
+        assert (out / "growth_summary.png").is_file() and not [p for p in out.rglob(".*") if ".tmp" in p.name]
 
 
 @pytest.mark.slow
@@ -209,7 +211,8 @@ def _chromium() -> str | None:
 @pytest.mark.skipif(_chromium() is None, reason="no chromium binary found (scripts/setup.sh installs Debian's "
                                                 "chromium; or set FRUITTRACK_CHROMIUM)")
 def test_report_opens_in_headless_chromium_with_every_row_and_picture(runs):
-    from playwright.sync_api import sync_playwright
+    sync_playwright = pytest.importorskip("playwright.sync_api", reason="playwright (the test extra) drives "
+                                          "chromium").sync_playwright
 
     report = runs["a"] / "report.html"
     assert "http" not in report.read_text()  # relative links only: no server, nothing fetched

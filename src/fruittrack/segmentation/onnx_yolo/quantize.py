@@ -164,28 +164,18 @@ def decode_tail(model) -> list[str]:
         a = numpy_helper.to_array(w)  # the DFL's 1x1 convolution holds the bin indices 0..15: a fixed expectation
         return not (a.shape[0] == 1 and np.array_equal(a.ravel(), np.arange(a.size)))
 
-    consumers: dict[str, list] = {}
-    for node in model.graph.node:
+    nodes = list(model.graph.node)
+    conv = [real_conv(n) for n in nodes]
+    consumers: dict[str, list[int]] = {}
+    for k, node in enumerate(nodes):
         for name in node.input:
-            consumers.setdefault(name, []).append(node)
-    feeds_conv: dict[str, bool] = {}
-
-    def reaches_conv(node) -> bool:  # some path from this node's outputs passes a real convolution
-        if node.name in feeds_conv:
-            return feeds_conv[node.name]
-        feeds_conv[node.name] = False  # a graph is acyclic; this only guards the recursion
-        found = any(real_conv(c) or reaches_conv(c) for out in node.output for c in consumers.get(out, []))
-        feeds_conv[node.name] = found
-        return found
-
-    import sys
-
-    limit = sys.getrecursionlimit()
-    sys.setrecursionlimit(max(limit, 10 * len(model.graph.node)))
-    try:
-        return [n.name for n in model.graph.node if not real_conv(n) and not reaches_conv(n)]
-    finally:
-        sys.setrecursionlimit(limit)
+            consumers.setdefault(name, []).append(k)
+    # Whether some path from a node's outputs passes a real convolution, from the outputs back: ONNX lists the
+    # nodes in topological order, so every consumer of a node is decided before the node itself.
+    reaches_conv = [False] * len(nodes)
+    for k in reversed(range(len(nodes))):
+        reaches_conv[k] = any(conv[c] or reaches_conv[c] for out in nodes[k].output for c in consumers.get(out, []))
+    return [n.name for n, c, r in zip(nodes, conv, reaches_conv) if not c and not r]
 
 
 class _Calibration:
@@ -239,7 +229,7 @@ def quantize_model(model_path: Path, out: Path, calib_rgb: Iterable[np.ndarray],
     fp32 = YoloOnnxSegmenter(model_path, onnx_cfg)
     frames = list(calib_rgb)
     if not frames:
-        raise ConfigError("no calibration frames: the --calib sequence is empty")
+        raise ConfigError(f"{model_path}: no calibration frames given; expected at least one RGB frame")
     sizes = []
     for rgb in frames:
         det = fp32(rgb)
@@ -287,8 +277,11 @@ def quantize_sequence(model_path: Path, calib_dir: Path, out: Path, cfg) -> Quan
     """:func:`quantize_model` with ``cfg.quantize.calibration_frames`` frames of the recording ``calib_dir`` (any
     format ``fruittrack map`` reads) and the thresholds of ``cfg.segmentation.onnx``."""
     from ...dataloaders import open_from_config
+    from ...errors import InputError
 
     seq = open_from_config(Path(calib_dir), cfg)
+    if len(seq) == 0:
+        raise InputError(calib_dir, "no frames; expected a recording with frames to calibrate on")
     idx = calibration_indices(len(seq), cfg.quantize.calibration_frames)
     return quantize_model(Path(model_path), Path(out), (seq.read_rgb(int(i)) for i in idx), cfg.quantize,
                           cfg.segmentation.onnx)
