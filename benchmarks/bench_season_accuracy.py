@@ -60,7 +60,7 @@ def simulate_rows(args) -> list[list[Path]]:
     return rows
 
 
-def run_season(rows: list[list[Path]], out: Path, workers: int) -> float:
+def run_season(rows: list[list[Path]], out: Path, workers: int, sets: list[str]) -> float:
     manifest = out.parent / "manifest.csv"
     with open(manifest, "w", newline="") as f:
         w = csv.writer(f)
@@ -70,7 +70,7 @@ def run_season(rows: list[list[Path]], out: Path, workers: int) -> float:
                 w.writerow([f"row{r}", DATES[k], str(p)])
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, "-m", "fruittrack.cli", "-q", "season", str(manifest), "--out", str(out),
-                        "--workers", str(workers)], capture_output=True, text=True,
+                        "--workers", str(workers), *[a for kv in sets for a in ("--set", kv)]], capture_output=True, text=True,
                        env=dict(os.environ, PYTHONPATH=str(ROOT / "src")))
     if p.returncode != 0:
         raise SystemExit(f"season failed: {p.stderr.strip().splitlines()[-1:]}")
@@ -130,19 +130,21 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=None, help="frames per session (default: the whole row)")
     ap.add_argument("--scene", default="default")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ap.add_argument("--tag", default="", help="suffix of the run folder and the result files")
     args = ap.parse_args()
     rows = simulate_rows(args)
-    out = WORK / "season_accuracy" / f"run_{args.scene}_L{args.row_length_m:g}_F{args.frames}" / "season"
+    out = WORK / "season_accuracy" / f"run_{args.scene}_L{args.row_length_m:g}_F{args.frames}{args.tag}" / "season"
     out.parent.mkdir(parents=True, exist_ok=True)
-    seconds = run_season(rows, out, args.workers)
+    seconds = run_season(rows, out, args.workers, args.sets)
     res = evaluate(rows, out)
-    record("season_accuracy", {"args": vars(args), "seconds": round(seconds, 1), **res})
+    record("season_accuracy" + args.tag, {"args": vars(args), "seconds": round(seconds, 1), **res})
     s, g, h = res["size"], res["growth"], res["harvest"]
     info = machine()
     lines = ["# Season accuracy (`benchmarks/bench_season_accuracy.py`)", "",
              f"{args.rows} rows x {args.sessions} sessions, scene {args.scene}, {args.row_length_m:g} m rows, "
              f"frames {args.frames or 'whole row'}, GT masks; commit {info['commit']}, {info['date']}, "
-             f"load {os.getloadavg()[0]:.1f}; season {seconds:.0f} s with {args.workers} worker(s).", "",
+             f"load {os.getloadavg()[0]:.1f}; extra settings: {' '.join(args.sets) or 'none'}; season {seconds:.0f} s with {args.workers} worker(s).", "",
              "| criterion (issue 16) | measured | target |", "|---|---|---|",
              f"| diameter error, fruits seen in >= {MIN_VIEWS} frames | median {100 * s['median']:.1f} %, p90 "
              f"{100 * s['p90']:.1f} %, worst {100 * s['worst']:.1f} % ({s['fruits']} fruit-visits) | median < 10 % |",
@@ -155,7 +157,7 @@ def main() -> None:
         fmt = (lambda v: f"{100 * v:.1f}" if v is not None else "-")
         lines.append(f"| {p['row']} | {p['session']} | {p['fruits']} | {fmt(p['median'])} | {fmt(p['p90'])} |")
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "season_accuracy.md").write_text("\n".join(lines) + "\n")
+    (RESULTS / f"season_accuracy{args.tag}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
