@@ -600,8 +600,9 @@ def test_emulator_is_built_from_its_config_section(base):
 
 @pytest.fixture(scope="module")
 def long_seq(tmp_path_factory) -> Path:
-    """The tiny sequence, 200 frames: a map run that lasts long enough to be interrupted."""
-    return write_tiny_sequence(tmp_path_factory.mktemp("fuzz_long") / "seq", frames=200)
+    """The tiny sequence, 2000 frames: a map run that lasts long enough to be interrupted (it maps 500-700 frames/s,
+    and its first mask reaches the staging folder through the writer thread some frames late)."""
+    return write_tiny_sequence(tmp_path_factory.mktemp("fuzz_long") / "seq", frames=2000)
 
 
 @pytest.mark.slow
