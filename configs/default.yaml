@@ -108,7 +108,7 @@ alignment:
 association:
   ref_gate_m: 0.2345
   final_assignment: hungarian
-  adaptive_gate: false
+  adaptive_gate: true
   adaptive_min_pairs: 10
   ripening_order: true
   max_hue_regress_deg: 30.0

@@ -354,14 +354,15 @@ class AssociationConfig:
     ref_gate_m: Pos = 0.2345
     # hungarian: one-to-one assignment of whole tracks at the end of the session; greedy: the paper's per-frame rule.
     final_assignment: Literal["hungarian", "greedy"] = "hungarian"
-    # Optionally narrow the gate to what this pair of sessions shows: after a first assignment, pairs farther than
-    # Q3 + 3 IQR of the matched displacements (Tukey's far-out fence, about 4x the mean for gamma-like
-    # displacements; Lobefaro et al. 2025, Table V: std ~ mean) are refused, so a young fruit that appeared near a
-    # harvested green one (which the ripening order below cannot tell apart) does not inherit its id. It trades
-    # recall for precision, about evenly (measured: docs/defaults.md), and can cut a true pair that moved more than
-    # the others. Off by default, as in the paper: real rows mix still and handled plants, whose far movers it would
-    # cut. At 17 cm mean the fence stays above ref_gate_m. Needs adaptive_min_pairs first pairs.
-    adaptive_gate: bool = False
+    # Narrow the gate to what this pair of sessions shows: after a first assignment, pairs farther than Q3 + 3 IQR
+    # of the matched displacements (Tukey's far-out fence, about 4x the mean for gamma-like displacements; Lobefaro
+    # et al. 2025, Table V: std ~ mean) are refused, so a young fruit that appeared near a harvested one (which
+    # neither the ripening order nor the size rule below can tell apart) does not inherit its id. A wrong id
+    # corrupts two growth curves, a lost one splits one: on a simulated season it keeps every harvested fruit's id
+    # off other fruits (14 of 14, 11 of 14 without), at the cost of cutting a true pair that moved far more than the
+    # rest of its row (measured: docs/defaults.md). Off for rows where some plants were handled and others not
+    # (their far movers would be cut). At 17 cm mean the fence stays above ref_gate_m. Needs adaptive_min_pairs.
+    adaptive_gate: bool = True
     adaptive_min_pairs: PosInt = 10
     # Fruits ripen (green -> yellow/orange -> red) and never turn back: a pair whose current colour is greener
     # than the reference colour by more than this many degrees of hue is refused (e.g. a young green fruit
