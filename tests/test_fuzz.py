@@ -612,8 +612,11 @@ def test_signal_removes_the_staging_folder(sig, rc, long_seq, tmp_path):
     out = tmp_path / "out"
     before = tree_hash(long_seq)
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
+    # a default disposition in the child whatever this process inherited or was given by an earlier test (a
+    # process started with SIGINT ignored keeps ignoring it, as background jobs of a shell do)
     proc = subprocess.Popen([sys.executable, "-m", "fruittrack.cli", "-q", "map", str(long_seq), "--out", str(out),
-                             *GIVEN], stderr=subprocess.PIPE, env=env)
+                             *GIVEN], stderr=subprocess.PIPE, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while not list(tmp_path.glob(".out.tmp-*/masks/*.png")) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.02)
