@@ -113,6 +113,7 @@ association:
   ripening_order: true
   max_hue_regress_deg: 30.0
   min_size_ratio: 0.6
+  min_size_ratio_fitted: 0.8
   max_distance_ratio: 1.0
   min_matched_fraction: 0.2
   min_fruits_to_judge: 10

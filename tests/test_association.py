@@ -108,5 +108,13 @@ def test_size_rule_refuses_a_far_pair_whose_fruit_shrank_and_keeps_near_ones():
         res = a.finish({track.id: diameter})
         assert list(res.status.values()) == [expect], (centre, diameter)
         assert res.n_shrunk == (expect == "new")
+    # two accepted sphere fits are trusted further: 0.69x is another fruit for them, not for a silhouette
+    for fitted, expect in ((True, "new"), (False, "matched")):
+        a = HungarianAssociator(ref_ids, ref_c, A(min_size_ratio=0.6, min_size_ratio_fitted=0.8), T,
+                                ref_diameter_m=ref_d, ref_fitted=np.array([True]))
+        a.step(obs(0, [[0.12, 0, 0]]))
+        (track,) = a.tracks()
+        res = a.finish({track.id: 0.69 * 0.08}, {track.id: fitted})
+        assert list(res.status.values()) == [expect], fitted
     off = HungarianAssociator(ref_ids, ref_c, A(min_size_ratio=0.0), T, ref_diameter_m=ref_d)
     assert not off.wants_sizes

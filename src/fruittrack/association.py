@@ -141,7 +141,8 @@ class HungarianAssociator(_ReferenceIds):
     ``min_size_ratio`` with ``ref_diameter_m``: the size rule (:attr:`wants_sizes`)."""
 
     def __init__(self, ref_ids: np.ndarray, ref_centroids: np.ndarray, a: "AssociationConfig", t: "TrackingConfig",
-                 ref_hue_deg: np.ndarray | None = None, ref_diameter_m: np.ndarray | None = None):
+                 ref_hue_deg: np.ndarray | None = None, ref_diameter_m: np.ndarray | None = None,
+                 ref_fitted: np.ndarray | None = None):
         super().__init__(ref_ids)
         self.ref_centroids = np.asarray(ref_centroids, np.float64).reshape(-1, 3)
         self.ref_gate_m, self.gate_m = a.ref_gate_m, t.gate_m
@@ -153,7 +154,8 @@ class HungarianAssociator(_ReferenceIds):
         self.max_hue_regress_deg = a.max_hue_regress_deg
         self.max_distance_ratio = a.max_distance_ratio
         self.ref_diameter_m = None if ref_diameter_m is None else np.asarray(ref_diameter_m, np.float64)
-        self.min_size_ratio = a.min_size_ratio
+        self.min_size_ratio, self.min_size_ratio_fitted = a.min_size_ratio, a.min_size_ratio_fitted
+        self.ref_fitted = None if ref_fitted is None else np.asarray(ref_fitted, bool)
         self.n_ambiguous = 0  # pairs left unmatched by the ratio test
         self.n_shrunk = 0  # pairs of the plain assignment refused because the later fruit is much smaller
         self.session = Centers3DTracker(t.gate_m, t.update)
@@ -172,25 +174,33 @@ class HungarianAssociator(_ReferenceIds):
         """The session's tracks before the final assignment (their ids label the map and masks until then)."""
         return list(self.session.book.tracks.values())
 
-    def finish(self, track_diameters_m: dict[int, float] | None = None) -> SessionResult:
-        """The final ids; ``track_diameters_m`` (track id -> measured diameter) enables the size rule."""
+    def finish(self, track_diameters_m: dict[int, float] | None = None,
+               track_fitted: dict[int, bool] | None = None) -> SessionResult:
+        """The final ids; ``track_diameters_m`` (track id -> measured diameter) enables the size rule,
+        ``track_fitted`` (track id -> the diameter is an accepted sphere fit) its tighter ratio."""
         tracks = self.tracks()
-        dist = self._distances(tracks, track_diameters_m)
+        dist = self._distances(tracks, track_diameters_m, track_fitted)
         pairs = self._pairs(dist)
         anchors = {tracks[r].id: int(self.ref_ids[c]) for r, c in pairs}
         lut, fruit_tracks = self._final_ids(tracks, anchors)
         return self._result(lut, fruit_tracks, gate_used_m=self.gate_used_m, n_ambiguous=self.n_ambiguous,
                             n_shrunk=self.n_shrunk)
 
-    def _distances(self, tracks: list[Track], track_diameters_m: dict[int, float] | None = None) -> np.ndarray:
+    def _distances(self, tracks: list[Track], track_diameters_m: dict[int, float] | None = None,
+                   track_fitted: dict[int, bool] | None = None) -> np.ndarray:
         """(tracks, reference fruits) distances of robust centroids; inf where the colour went back, and where a
         pair beyond the intra-session gate would have shrunk (:attr:`wants_sizes`)."""
         cents = np.array([t.robust_centroid() for t in tracks]).reshape(-1, 3)
         dist = pairwise_distances(cents, self.ref_centroids)
         if track_diameters_m is not None and self.wants_sizes:
-            # fruits grow: a far pair whose later fruit is much smaller is another fruit (NaN sizes: no opinion)
+            # fruits grow: a far pair whose later fruit is much smaller is another fruit (NaN sizes: no opinion);
+            # two accepted sphere fits are trusted to min_size_ratio_fitted, anything else to min_size_ratio
             d_cur = np.array([track_diameters_m.get(t.id, np.nan) for t in tracks], np.float64)
-            shrunk = d_cur[:, None] < self.min_size_ratio * self.ref_diameter_m[None, :]
+            ratio = np.full(dist.shape, self.min_size_ratio)
+            if track_fitted is not None and self.ref_fitted is not None and len(self.ref_fitted) == len(self.ref_ids):
+                fit_cur = np.array([bool(track_fitted.get(t.id, False)) for t in tracks])
+                ratio[fit_cur[:, None] & self.ref_fitted[None, :]] = self.min_size_ratio_fitted
+            shrunk = d_cur[:, None] < ratio * self.ref_diameter_m[None, :]
             refused = shrunk & (dist > self.gate_m) & (dist < self.ref_gate_m)
             if refused.any():  # how many pairs of the assignment without the rule it refuses
                 self.n_shrunk = sum(bool(refused[r, c]) for r, c in hungarian_gated(dist, self.ref_gate_m))
@@ -310,4 +320,6 @@ def make_associator(cfg, ref) -> GreedyAssociator | HungarianAssociator | Inter2
         return GreedyAssociator(ref.fruits.ids, ref.fruits.centroids, a, t)
     if a.final_assignment != "hungarian":
         raise ValueError(f"unknown final assignment {a.final_assignment!r}")
-    return HungarianAssociator(ref.fruits.ids, ref.fruits.centroids, a, t, ref.fruits.hue_deg, ref.fruits.diameter_m)
+    fitted = None if ref.fruits.quality is None else ref.fruits.quality == "ok"
+    return HungarianAssociator(ref.fruits.ids, ref.fruits.centroids, a, t, ref.fruits.hue_deg, ref.fruits.diameter_m,
+                               fitted)

@@ -375,6 +375,10 @@ class AssociationConfig:
     # size: a partly hidden fruit's measured diameter can fall well below its true one (0.2-0.6x on simulated
     # rows), and one fruit seen twice lies within that gate. 0 = off. Lower it for measurements you trust less.
     min_size_ratio: Fraction = 0.6
+    # The same rule where both diameters come from accepted sphere fits (fruits.csv quality "ok"): their p90 error is
+    # ~12 % (benchmarks/results/fruit_size.md), so a fruit that grew cannot measure below ~(1 - 0.12) / (1 + 0.12),
+    # about 0.8x, of its reference. Lower it for a sensor whose fits you trust less.
+    min_size_ratio_fitted: Fraction = 0.8
     # Lowe's ratio test on the final pairs: a pair is kept only when its distance is below this times the distance
     # to the next candidate of either fruit; the others get new ids. 1 = off (the paper keeps every pair in the
     # gate). Lower it when a wrong id costs more than a lost one (growth curves); what 0.5 trades is in

@@ -77,21 +77,24 @@ def finish_session(run: SessionRun, tracker: Tracker, seq: Sequence, masks_out: 
     and one row per final fruit from the tracks that carry its id."""
     with run.timer("finalize"):
         if getattr(tracker, "wants_sizes", False):
-            res = tracker.finish(track_diameters(run, tracker.tracks(), seq.camera.T_base_from_cam, cfg.measurement))
+            res = tracker.finish(*track_diameters(run, tracker.tracks(), seq.camera.T_base_from_cam, cfg.measurement))
         else:
             res = tracker.finish()
         relabel_outputs(run, res.lut, seq, masks_out)
     return res, FruitTable.from_fruits(res.fruits())
 
 
-def track_diameters(run: SessionRun, tracks: list, T_base_from_cam: np.ndarray, m) -> dict[int, float]:
+def track_diameters(run: SessionRun, tracks: list, T_base_from_cam: np.ndarray,
+                    m) -> tuple[dict[int, float], dict[int, bool]]:
     """Track id -> diameter measured as ``fruits.csv`` measures a fruit (:func:`measure_fruits` on the track's
-    own map points, which carry its id until the final assignment relabels them)."""
+    own map points, which carry its id until the final assignment relabels them), and whether it is an accepted
+    sphere fit (quality ok)."""
     table = FruitTable.from_fruits(tracks)
     points, colors, labels = run.voxel_map.extract()
     measured = measure_fruits(table, points, colors, group_by_label(labels, table.ids),
                               run.poses @ T_base_from_cam, m)
-    return dict(zip(table.ids.tolist(), measured.diameter_m.tolist()))
+    ids = table.ids.tolist()
+    return dict(zip(ids, measured.diameter_m.tolist())), dict(zip(ids, (measured.quality == "ok").tolist()))
 
 
 def _open_sequence(path: Path, cfg: Config) -> Sequence:
