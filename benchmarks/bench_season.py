@@ -23,14 +23,13 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import ROOT, WORK, record, simulated_session  # noqa: E402
+from common import ROOT, WORK, record, simulated_session, write_season_manifest  # noqa: E402
 
 # This checkout's package, for the CLI subprocesses and for the cluster started here (its scheduler unpickles the
 # tasks, so it needs the same fruittrack as the client).
 sys.path.insert(0, str(ROOT / "src"))
 os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT / "src"), os.environ.get("PYTHONPATH")) if p)
 
-DATES = ["2026-05-01", "2026-05-08", "2026-05-15", "2026-05-22", "2026-05-29", "2026-06-05", "2026-06-12"]
 
 
 def children_cpu_s() -> float:
@@ -63,9 +62,7 @@ def main() -> None:
     work = WORK / "season_runs"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
-    manifest = work / "season.csv"
-    manifest.write_text("row,date,path\n" + "".join(f"{row},{DATES[k]},{p}\n" for row, ps in rows.items()
-                                                    for k, p in enumerate(ps)))
+    manifest = write_season_manifest(work / "season.csv", rows)
     runs = {"1 worker": run(manifest, work / "w1", "--workers", "1"),
             "2 workers": run(manifest, work / "w2", "--workers", "2"),
             "resumed (1 worker)": run(manifest, work / "w1", "--workers", "1")}

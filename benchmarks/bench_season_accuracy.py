@@ -33,11 +33,11 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import RESULTS, ROOT, WORK, machine, record  # noqa: E402
+from common import RESULTS, ROOT, WORK, machine, record, write_season_manifest  # noqa: E402
+from common import SEASON_DATES as DATES  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "src"))
 
-DATES = ["2026-05-01", "2026-05-08", "2026-05-15", "2026-05-22", "2026-05-29", "2026-06-05", "2026-06-12"]
 MIN_VIEWS = 10
 MIN_GROWTH = 0.10
 
@@ -61,13 +61,7 @@ def simulate_rows(args) -> list[list[Path]]:
 
 
 def run_season(rows: list[list[Path]], out: Path, workers: int, sets: list[str]) -> float:
-    manifest = out.parent / "manifest.csv"
-    with open(manifest, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["row", "date", "path"])
-        for r, paths in enumerate(rows):
-            for k, p in enumerate(paths):
-                w.writerow([f"row{r}", DATES[k], str(p)])
+    manifest = write_season_manifest(out.parent / "manifest.csv", {f"row{r}": ps for r, ps in enumerate(rows)})
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, "-m", "fruittrack.cli", "-q", "season", str(manifest), "--out", str(out),
                         "--workers", str(workers), *[a for kv in sets for a in ("--set", kv)]], capture_output=True, text=True,

@@ -61,3 +61,15 @@ def simulated_session(name: str, frames: int, seed: int = 0, sessions: int = 1, 
     cfg = load_config(None, list(sets))
     return simulate(out, cfg, sessions=sessions, seed=seed, frames=frames, regime=None, contact_sheet=False,
                     overwrite=True, progress=None)
+
+
+# Weekly visit dates of the simulated seasons (bench_season*.py): session k of a row is visited on DATES[k].
+SEASON_DATES = ["2026-05-01", "2026-05-08", "2026-05-15", "2026-05-22", "2026-05-29", "2026-06-05", "2026-06-12"]
+
+
+def write_season_manifest(path: Path, rows: dict) -> Path:
+    """A ``fruittrack season`` manifest (CSV row,date,path): ``rows`` maps a row name to its session folders, in
+    visit order, dated by :data:`SEASON_DATES`."""
+    path.write_text("row,date,path\n" + "".join(f"{row},{SEASON_DATES[k]},{p}\n" for row, ps in rows.items()
+                                                 for k, p in enumerate(ps)))
+    return path
