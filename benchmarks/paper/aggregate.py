@@ -53,39 +53,35 @@ def table3_rows(maps: list) -> list:
     return rows
 
 
-def table4_rows(assocs: list) -> list:
-    """Table IV: inter-session association of the associate runs, per detector x variant x regime."""
-    rows = []
+def _per_regime(assocs: list):
+    """Per detector x variant x regime: the row's key fields and the evaluations of its associate runs."""
     for block, v in _block_variants():
         for regime in REGIMES:
             sel = _select(assocs, block=block, variant=v, regime=regime)
-            e = [r["eval"] for r in sel]
-            rows.append({
-                "block": block, "variant": v, "regime": regime, "runs": len(sel),
-                **{f"det_{k}": [_g(x, "detection", k) for x in e] for k in ("accuracy", "recall", "f1")},
-                "recall": [_g(x, "inter_association", "recall") for x in e],
-                "f1": [_g(x, "inter_association", "f1") for x in e],
-                "tp": sum(_g(x, "inter_association", "tp") or 0 for x in e),
-                "fn": sum(_g(x, "inter_association", "fn") or 0 for x in e),
-                "ignored": sum(_g(x, "inter_association", "ignored") or 0 for x in e),
-                "hz": [r["summary"]["fps"] for r in sel]})
-    return rows
+            yield {"block": block, "variant": v, "regime": regime, "runs": len(sel)}, sel, [r["eval"] for r in sel]
+
+
+def table4_rows(assocs: list) -> list:
+    """Table IV: inter-session association of the associate runs, per detector x variant x regime."""
+    return [{
+        **key,
+        **{f"det_{k}": [_g(x, "detection", k) for x in e] for k in ("accuracy", "recall", "f1")},
+        "recall": [_g(x, "inter_association", "recall") for x in e],
+        "f1": [_g(x, "inter_association", "f1") for x in e],
+        "tp": sum(_g(x, "inter_association", "tp") or 0 for x in e),
+        "fn": sum(_g(x, "inter_association", "fn") or 0 for x in e),
+        "ignored": sum(_g(x, "inter_association", "ignored") or 0 for x in e),
+        "hz": [r["summary"]["fps"] for r in sel]} for key, sel, e in _per_regime(assocs)]
 
 
 def table1_rows(assocs: list) -> list:
     """Table I: fruit matching on the 3D maps of the associate runs, per detector x variant x regime."""
-    rows = []
-    for block, v in _block_variants():
-        for regime in REGIMES:
-            sel = _select(assocs, block=block, variant=v, regime=regime)
-            e = [r["eval"] for r in sel]
-            rows.append({
-                "block": block, "variant": v, "regime": regime, "runs": len(sel),
-                **{k: [_g(x, "map", k) for x in e] for k in ("accuracy", "accuracy_total", "precision", "recall", "f1")},
-                **{k: sum(_g(x, "map", k) or 0 for x in e) for k in ("tpm", "wpm", "tn", "fn", "fp", "matched",
-                                                                       "pred_instances", "gt_instances")},
-                "gt_fruits_in_both": None})
-    return rows
+    return [{
+        **key,
+        **{k: [_g(x, "map", k) for x in e] for k in ("accuracy", "accuracy_total", "precision", "recall", "f1")},
+        **{k: sum(_g(x, "map", k) or 0 for x in e) for k in ("tpm", "wpm", "tn", "fn", "fp", "matched",
+                                                               "pred_instances", "gt_instances")},
+        "gt_fruits_in_both": None} for key, _, e in _per_regime(assocs)]
 
 
 def _odometry_row(stage: str, variant: str, regime: str, sel: list) -> dict:
