@@ -105,6 +105,8 @@ alignment:
   ransac_max_iterations: 100000
   ransac_confidence: 0.999
   max_ambiguity: 0.9
+  free_space_check: true
+  free_space_view_step_m: 0.05
 association:
   ref_gate_m: 0.2345
   final_assignment: hungarian

@@ -245,7 +245,7 @@ def test_ambiguous_bootstrap_grows_until_unique(monkeypatch):
     def submaps(*subs):
         def gen(seq, cfg, gate_only):
             for k, s in enumerate(subs):
-                yield s, None, 10 * (k + 1), np.zeros((0, 3))
+                yield s, None, 10 * (k + 1), np.zeros((0, 3)), None
         return gen
 
     monkeypatch.setattr(pipeline, "bootstrap_submaps", submaps(short, long_))
@@ -255,3 +255,84 @@ def test_ambiguous_bootstrap_grows_until_unique(monkeypatch):
     monkeypatch.setattr(pipeline, "bootstrap_submaps", submaps(short, short))
     with pytest.raises(AmbiguousAlignmentError, match=r"CUR: frames 0-19 fit the reference in more than one place"):
         pipeline.register_bootstrap(seq, cfg, False, anchors, np.eye(4), ref)
+
+
+# ------------------------------------------------------------------------------------------ free space
+
+POSTS_X = np.arange(0.0, 2.81, 0.4)  # a row that starts at x = 0 and repeats exactly every 0.4 m
+_K = np.array([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]])
+_R_REF_FROM_CAM = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # looking along +y at the row, x to the right
+
+
+def _render_depth(T_ref_from_cam: np.ndarray, w: int = 160, h: int = 120) -> np.ndarray:
+    """Ray-cast depth of the floor (z = 0) and plants (cylinders of radius 10 cm), 1.2 m tall,
+    at ``POSTS_X`` on y = 0.7."""
+    u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    d_cam = np.stack([(u - _K[0, 2]) / _K[0, 0], (v - _K[1, 2]) / _K[1, 1], np.ones_like(u)], axis=-1)
+    d = d_cam @ T_ref_from_cam[:3, :3].T
+    o = T_ref_from_cam[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d[..., 2] < 0, -o[2] / d[..., 2], np.inf)
+        a = d[..., 0] ** 2 + d[..., 1] ** 2
+        for x in POSTS_X:
+            b = 2 * (d[..., 0] * (o[0] - x) + d[..., 1] * (o[1] - 0.7))
+            c = (o[0] - x) ** 2 + (o[1] - 0.7) ** 2 - 0.1 ** 2
+            tc = (-b - np.sqrt(b * b - 4 * a * c)) / (2 * a)
+            hit = np.isfinite(tc) & (tc > 0) & (o[2] + tc * d[..., 2] >= 0) & (o[2] + tc * d[..., 2] <= 1.2)
+            t = np.where(hit & (tc < t), tc, t)
+    return np.where(np.isfinite(t), t, 0.0)  # the depth: d_cam has unit z
+
+
+def _post_row_anchors() -> np.ndarray:
+    """The reference's anchors: the plants and the strip of floor they stand on."""
+    g = np.arange(-1.5, 4.0, 0.02)
+    floor = np.array([(x, y, 0.0) for x in g for y in np.arange(0.4, 1.0, 0.02)])
+    a = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    posts = np.array([(x + 0.1 * np.cos(t), 0.7 + 0.1 * np.sin(t), z) for x in POSTS_X for t in a
+                      for z in np.arange(0.0, 1.2, 0.02)])
+    return np.concatenate([floor, posts])
+
+
+def _post_row_session(T_ref_from_odom: np.ndarray):
+    """A later session driving from x = -0.6 to 0.6 m (reference frame) past the row's start: its submap (odometry
+    frame) and its depth views."""
+    from fruittrack.registration import DepthViews
+
+    T_odom_from_cam, depths, pts = [], [], []
+    for x in np.linspace(-0.6, 0.6, 25):
+        T_ref_from_cam = make_T(_R_REF_FROM_CAM, [x, 0.0, 0.6])
+        D = _render_depth(T_ref_from_cam)
+        T_oc = invert(T_ref_from_odom) @ T_ref_from_cam
+        vv, uu = np.nonzero(D[::4, ::4] > 0)
+        z = D[::4, ::4][vv, uu]
+        p_cam = np.column_stack([(4 * uu - _K[0, 2]) * z / _K[0, 0], (4 * vv - _K[1, 2]) * z / _K[1, 1], z])
+        pts.append(transform(T_oc, p_cam[z < 2.5]))
+        T_odom_from_cam.append(T_oc)
+        depths.append(D[::2, ::2])
+    views = DepthViews(np.array(T_odom_from_cam), np.array(depths), 2, _K, 0.1, 2.5, 0.001, 0.0015)
+    return np.concatenate(pts), views
+
+
+def test_free_space_rules_out_a_plant_spacing_alias():
+    """The row repeats exactly every 0.4 m and the later session starts 0.2 m from the same-start guess: the
+    truth and the alias 0.4 m further along fit its points equally (floor and plants), and no fruit tells
+    them apart: refused before. Under the alias the reference's first plant stands where the camera saw the floor
+    behind it; the free-space test rules it out (issue 11)."""
+    from fruittrack.errors import AmbiguousAlignmentError
+    from fruittrack.registration import free_space_consistency
+
+    anchors = AnchorMap(_post_row_anchors(), VOXELS)
+    T_true = make_T(None, [-0.2, 0.0, 0.0])
+    T_alias = make_T(None, [0.2, 0.0, 0.0])
+    src, views = _post_row_session(T_true)
+    c_true, n_true = free_space_consistency(views, anchors.levels[-1][0], T_true, 0.03)
+    c_alias, n_alias = free_space_consistency(views, anchors.levels[-1][0], T_alias, 0.03)
+    # below 1 at the truth: the points on a plant's silhouette, whose pixels miss it
+    assert c_true > 0.9 and n_true > 10000, (c_true, n_true)
+    assert c_alias < c_true - 0.2, (c_alias, c_true)
+    with pytest.raises(AmbiguousAlignmentError, match="fit the reference in more than one place"):
+        bootstrap(src, None, anchors, np.eye(4), _settings(), (0, 24), "CUR")  # without the views
+    res, info = bootstrap(src, None, anchors, np.eye(4), _settings(), (0, 24), "CUR", views=views)
+    dt, dr = _pose_error(res.fit.T_target_from_source, T_true)
+    assert dt < 0.01 and dr < 0.3, (dt, dr, info)
+    assert info["free_space"]["resolved"] and info["free_space"]["ambiguity"] < 0.9, info["free_space"]

@@ -348,6 +348,12 @@ class AlignmentConfig:
     # Refuse a bootstrap (or a re-localisation) when an alternative transform (a plant spacing along the row, say)
     # fits this fraction as well as the chosen one.
     max_ambiguity: Annotated[float, Range(0, 1, lo_open=True)] = 0.9
+    # Where the fitness and the fruits leave the bootstrap ambiguous, the camera's free space decides: a fit that
+    # puts reference structure where the current frames saw through to something behind it (the row's first plant
+    # under a plant-spacing alias) is ruled out (registration.free_space_evidence). The bootstrap keeps one depth
+    # image every free_space_view_step_m of travel for it (every 2nd pixel: ~1.2 MB per 640x480 view).
+    free_space_check: bool = True
+    free_space_view_step_m: Pos = 0.05
 
 
 @dataclass

@@ -233,21 +233,31 @@ def anchor_voxel_sizes_m(cfg: Config, gate_only: bool) -> tuple[float, float, fl
     return 4.0 * v, 2.0 * v, v
 
 
+# The free-space test's depth images: every 2nd pixel puts an anchor's pixel within one of its own, at a quarter of
+# the memory of the full image.
+FREE_SPACE_DEPTH_STRIDE = 2
+
+
 def bootstrap_submaps(seq: Sequence, cfg: Config, gate_only: bool):
     """The first stretch of a session mapped by odometry alone, yielded each time it has grown by
     ``alignment.bootstrap_m`` of travel (up to ``bootstrap_max_m``, at most ``bootstrap_max_frames`` frames, and once
-    more at the end of the session): ``(points_odom (N,3), near (N,), frames used, fruit_centroids_odom (K,3))``.
+    more at the end of the session): ``(points_odom (N,3), near (N,), frames used, fruit_centroids_odom (K,3),
+    views)``.
 
     ``points_odom`` are the ICP's source points of each frame at its pose, in the session's own world frame;
     ``near`` marks those inside the fruit gate (the row itself); ``fruit_centroids_odom`` is every fruit observation
     of those frames (Sec. III-B), the evidence that tells a plant spacing apart where the static structure
-    repeats."""
+    repeats; ``views`` (:class:`~fruittrack.registration.DepthViews`, or None with ``alignment.free_space_check``
+    off) one depth image every ``free_space_view_step_m``, the free space that can tell them apart where the fruits
+    cannot."""
+    from .registration import DepthViews
     from .segmentation import make_segmenter
 
     segmenter = make_segmenter(cfg.segmentation, seq)
     a = cfg.alignment
     poses = IcpPoses(cfg, seq.camera, np.eye(4), gate_only, keep_far=False)
     clouds, near, fruit_obs, travel, last = [], [], [], 0.0, None
+    view_poses, view_depths, next_view_m = [], [], 0.0
     n = min(len(seq), max(1, a.bootstrap_max_frames))
     next_m, yielded = a.bootstrap_m, 0
 
@@ -255,7 +265,10 @@ def bootstrap_submaps(seq: Sequence, cfg: Config, gate_only: bool):
         nonlocal yielded
         yielded = used
         fruits = np.concatenate(fruit_obs) if fruit_obs else np.zeros((0, 3))
-        return np.concatenate(clouds), np.concatenate(near), used, fruits
+        views = None if not a.free_space_check else DepthViews(
+            np.array(view_poses), np.array(view_depths), FREE_SPACE_DEPTH_STRIDE, seq.camera.K, poses.input.depth_min_m,
+            poses.depth_max_m, cfg.odometry.depth_noise_base_m, cfg.odometry.depth_noise_quadratic_per_m)
+        return np.concatenate(clouds), np.concatenate(near), used, fruits, views
 
     for i in range(n):
         frame = seq.frame(i)
@@ -267,13 +280,18 @@ def bootstrap_submaps(seq: Sequence, cfg: Config, gate_only: bool):
         fruit_obs.append(obs.centroids_world.reshape(-1, 3))
         travel += 0.0 if last is None else float(np.linalg.norm(T[:3, 3] - last))
         last = T[:3, 3]
+        if a.free_space_check and travel >= next_view_m:
+            view_poses.append(T @ seq.camera.T_base_from_cam)
+            d = frame.depth_m[::FREE_SPACE_DEPTH_STRIDE, ::FREE_SPACE_DEPTH_STRIDE]
+            view_depths.append(np.where(np.isfinite(d), d, 0.0).astype(np.float32))
+            next_view_m = travel + a.free_space_view_step_m
         if travel >= next_m:
             yield submap(i + 1)
             if next_m + 1e-9 >= a.bootstrap_max_m:
                 return
             next_m = min(next_m + a.bootstrap_m, a.bootstrap_max_m)
     if not clouds:
-        yield np.zeros((0, 3)), np.zeros(0, bool), n, np.zeros((0, 3))
+        yield np.zeros((0, 3)), np.zeros(0, bool), n, np.zeros((0, 3)), None
     elif yielded < n:  # the session (or bootstrap_max_frames) ended first
         yield submap(n)
 
@@ -287,10 +305,10 @@ def register_bootstrap(seq: Sequence, cfg: Config, gate_only: bool, anchors, T_g
 
     settings = registration_settings(cfg)
     refusal = None
-    for submap, near, n_boot, fruits_odom in bootstrap_submaps(seq, cfg, gate_only):
+    for submap, near, n_boot, fruits_odom, views in bootstrap_submaps(seq, cfg, gate_only):
         try:
             found, info = bootstrap(submap, near, anchors, T_guess, settings, (0, n_boot - 1), str(seq.root),
-                                    fruits_odom, ref.fruits.centroids)
+                                    fruits_odom, ref.fruits.centroids, views)
         except AmbiguousAlignmentError as e:
             log.info("%s; growing the bootstrap submap", e)
             refusal = e

@@ -45,7 +45,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import AlignmentError, AmbiguousAlignmentError
-from .geometry import pose_difference, transform
+from .geometry import invert, pose_difference, transform
 
 log = logging.getLogger(__name__)
 
@@ -500,9 +500,98 @@ def fruit_evidence(res: SearchResult, submap_odom, anchors: AnchorMap, fruits_od
     return res, info
 
 
+# --------------------------------------------------------------------------------------------- free space
+
+
+@dataclass(frozen=True)
+class DepthViews:
+    """Depth images of a submap's frames for :func:`free_space_consistency`: ``T_odom_from_cam (V,4,4)``,
+    ``depth_m (V,h,w)`` (every ``stride``-th pixel of the frame; 0 where nothing was measured), the frame's camera
+    matrix ``K``, the depth range the ICP trusts and the depth noise sigma(z) = base + quadratic z^2 (``odometry.*``)."""
+
+    T_odom_from_cam: np.ndarray
+    depth_m: np.ndarray
+    stride: int
+    K: np.ndarray
+    depth_min_m: float
+    depth_max_m: float
+    noise_base_m: float
+    noise_quadratic_per_m: float
+
+
+def free_space_consistency(views: DepthViews, points_ref: np.ndarray, T_ref_from_odom: np.ndarray,
+                           tolerance_m: float) -> tuple[float, int]:
+    """``(consistency, checked)``: of the reference points ``points_ref (N,3)`` in view of the current frames
+    (under ``T_ref_from_odom``), the share the current depth does not see through, and how many were checked.
+
+    A point is seen through where its pixel measured a surface more than ``tolerance_m`` + 3 sigma(z) beyond it,
+    and agrees within that margin; a nearer surface (something in front of it: a new leaf) and a pixel without
+    depth tell nothing. The submap fitness looks one way (current points with a reference point near them); this
+    looks back, along the camera's rays: a plant-spacing alias fits the current points nearly as well as the
+    truth, but puts reference structure (the row's first plant, a plant the current session lacks) where the
+    current camera saw the floor or the next row behind it (free-space carving, as in volumetric range-image
+    fusion: Curless and Levoy 1996). Points on a thin structure's silhouette are seen through under any pose (their
+    pixel misses it): the share is below 1 at the truth, and only comparable between poses of one submap."""
+    A = np.asarray(points_ref, dtype=np.float64).reshape(-1, 3)
+    K, s = views.K, views.stride
+    h, w = views.depth_m.shape[1:] if views.depth_m.ndim == 3 else (0, 0)
+    through = agree = 0
+    for T_odom_from_cam, D in zip(views.T_odom_from_cam, views.depth_m):
+        p = transform(invert(T_ref_from_odom @ T_odom_from_cam), A)
+        z = p[:, 2]
+        k = (z > views.depth_min_m) & (z < views.depth_max_m)
+        p, z = p[k], z[k]
+        u = np.floor((K[0, 0] * p[:, 0] / z + K[0, 2]) / s + 0.5).astype(np.int64)
+        v = np.floor((K[1, 1] * p[:, 1] / z + K[1, 2]) / s + 0.5).astype(np.int64)
+        k = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        d, z = D[v[k], u[k]], z[k]
+        margin = tolerance_m + 3.0 * (views.noise_base_m + views.noise_quadratic_per_m * z ** 2)
+        through += int(np.count_nonzero((d > 0) & (d > z + margin)))
+        agree += int(np.count_nonzero(np.abs(d - z) <= margin))
+    n = through + agree
+    return (1.0 - through / n if n else 1.0), n
+
+
+def free_space_evidence(res: SearchResult, samples: SubmapSamples, anchors: AnchorMap, views: DepthViews,
+                        rival_share: float, min_checked: int = 500) -> tuple[SearchResult, dict]:
+    """Where the fitness and the fruits leave a bootstrap ambiguous, let the current camera's free space decide.
+    Among the chosen fit and its rivals (distinct fits whose geometric fitness reaches ``rival_share``,
+    ``alignment.max_ambiguity``, of the choice's) the one with the best two-way score, fitness x
+    :func:`free_space_consistency`, is taken when every other scores below ``rival_share`` of it: the same margin
+    as the one-way ambiguity, now with both directions of the fit. Needs ``min_checked`` points in view; else, or
+    when no choice is unique, ``res`` stands (and the caller refuses it)."""
+    tol = res.fit.tolerance_m
+    A = anchors.levels[-1][0]
+    sep = (3.0 * anchors.voxel_sizes_m[-1], 3.0)  # distinct fits, as in _choose
+    cands = [res.fit]
+    for T in res.alternative_transforms:
+        f = register_submap(samples, anchors, T, first_level=1 if len(anchors.levels) > 1 else 0)
+        if f.fitness >= rival_share * res.fit.fitness and \
+                _distinct([f.T_target_from_source], [c.T_target_from_source for c in cands], 1, *sep):
+            cands.append(f)  # (a rival refined into the basin of one already taken is that one)
+    tests = [free_space_consistency(views, A, f.T_target_from_source, tol) for f in cands]
+    scores = [f.fitness * c for f, (c, _) in zip(cands, tests)]
+    k = int(np.argmax(scores))
+    others = [x for j, x in enumerate(scores) if j != k]
+    ambiguity = max(others) / scores[k] if others and scores[k] > 0 else (0.0 if not others else float("inf"))
+    resolved = bool(others) and tests[k][1] >= min_checked and ambiguity < rival_share
+    info = {"candidates": [[round(f.fitness, 4), round(c, 4), n] for f, (c, n) in zip(cands, tests)],
+            "chosen": k, "views": int(len(views.T_odom_from_cam)), "ambiguity": round(ambiguity, 3),
+            "resolved": resolved}
+    if not resolved:
+        return res, info
+    if k:
+        dt, dr = pose_difference(res.fit.T_target_from_source, cands[k].T_target_from_source)
+        log.info("free space moved the bootstrap registration by %.3f m / %.2f deg (consistency %.3f instead of "
+                 "%.3f)", dt, dr, tests[k][0], tests[0][0])
+    return SearchResult(cands[k], "free_space" if k else res.method, ambiguity, res.n_hypotheses, res.alternatives,
+                        res.alternative_transforms), info
+
+
 def bootstrap(submap_odom: np.ndarray, near: np.ndarray | None, anchors: AnchorMap, T_guess: np.ndarray,
               s: Settings, frames: tuple[int, int], where: str, fruits_odom: np.ndarray | None = None,
-              ref_fruits_world: np.ndarray | None = None) -> tuple[SearchResult, dict]:
+              ref_fruits_world: np.ndarray | None = None,
+              views: DepthViews | None = None) -> tuple[SearchResult, dict]:
     """Register the first submap (odometry frame) to the reference: :func:`search_alignment` from the same-start
     guess. Raises :class:`AlignmentError` (naming the frames) when the best fit is poor or ambiguous, or when the
     row itself (``near (N,)``: the submap's points inside the fruit gate, against the reference's) does not fit:
@@ -510,19 +599,27 @@ def bootstrap(submap_odom: np.ndarray, near: np.ndarray | None, anchors: AnchorM
 
     Fruits: where the static structure repeats (pots and stems every plant spacing, leaves redrawn) several fits are
     nearly as good, a plant spacing apart. The fruits seen in the bootstrap frames (``fruits_odom (K,3)``, every
-    observation) against the reference's (``ref_fruits_world (M,3)``) decide among them (:func:`fruit_evidence`)."""
+    observation) against the reference's (``ref_fruits_world (M,3)``) decide among them (:func:`fruit_evidence`).
+    Where they cannot (fruits moved by half a spacing, or too few seen), the submap's depth images (``views``)
+    may: :func:`free_space_evidence`."""
     samples = SubmapSamples(submap_odom, anchors.voxel_sizes_m)
     res = search_alignment(samples, anchors, T_guess, s, fruits_odom=fruits_odom, ref_fruits_world=ref_fruits_world,
                            pivot_world=T_guess[:3, 3])  # the odometry frame's origin: the robot at frame 0
     res, fruit_info = fruit_evidence(res, samples, anchors, fruits_odom, ref_fruits_world, s.max_ambiguity)
     log.debug("bootstrap fruit evidence: %s; alternatives %s", fruit_info, res.alternatives)
+    ambiguous = res.ambiguity >= s.max_ambiguity and not fruit_info.get("resolved")
+    free_info = None
+    if ambiguous and views is not None and res.method != "fruits":  # (a choice the fruits moved stays as it is)
+        res, free_info = free_space_evidence(res, samples, anchors, views, s.max_ambiguity)
+        log.debug("bootstrap free-space evidence: %s", free_info)
+        ambiguous = not free_info["resolved"]
     f = res.fit
     dt, dr = pose_difference(T_guess, f.T_target_from_source)
     info = {"frames": [frames[0], frames[1]], "points": f.n_source, "method": res.method,
             "fitness": round(f.fitness, 4), "rmse_m": round(f.rmse_m, 5), "ambiguity": round(res.ambiguity, 3),
             "offset_from_guess_m": round(dt, 4), "offset_from_guess_deg": round(dr, 3),
             "degenerate_dims": f.degenerate_dims, "hypotheses": res.n_hypotheses, "alternatives": res.alternatives,
-            "fruits": fruit_info}
+            "fruits": fruit_info, **({} if free_info is None else {"free_space": free_info})}
     log.info("bootstrap registration of frames %d-%d: %s, fitness %.3f, RMSE %.4f m, %.3f m / %.2f deg from the "
              "guess, ambiguity %.2f", frames[0], frames[1], res.method, f.fitness, f.rmse_m, dt, dr, res.ambiguity)
     # a floor aligns whatever stands on it: what stands on it must fit too
@@ -537,12 +634,13 @@ def bootstrap(submap_odom: np.ndarray, near: np.ndarray | None, anchors: AnchorM
             f"{100 * (1.0 if row is None else row):.0f}% of the row itself) lie within {100 * f.tolerance_m:.1f} cm "
             f"of its static structure (need {100 * s.min_fitness:.0f}%); not the same row, or the scene changed "
             f"beyond recognition")
-    if res.ambiguity >= s.max_ambiguity and not fruit_info.get("resolved"):
+    if ambiguous:
         raise AmbiguousAlignmentError(
             f"{where}: frames {frames[0]}-{frames[1]} fit the reference in more than one place (an alternative "
             f"{res.alternatives[0][1]:.2f} m / {res.alternatives[0][2]:.1f} deg away fits "
-            f"{100 * res.ambiguity:.0f}% as well, and the fruits seen do not tell them apart): a repetitive row; "
-            f"start the session nearer the reference's start or raise alignment.bootstrap_max_m")
+            f"{100 * res.ambiguity:.0f}% as well, and neither the fruits seen nor what the camera saw through "
+            f"tell them apart): a repetitive row; start the session nearer the reference's start or raise "
+            f"alignment.bootstrap_max_m")
     return res, info
 
 
