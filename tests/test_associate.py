@@ -126,3 +126,31 @@ def test_real_orchard_hour_later_keeps_all_ids(tmp_path):
     cur_ids = majority(id_votes(DATA / "grap_orchard" / "t123505", cur, 0.3, 3.0)[0])
     assert len(ref_ids) == 28 and len(cur_ids) == 28
     assert all(cur_ids[g] == ref_ids[g] for g in ref_ids)
+
+
+def test_bootstrap_views_see_through_a_plant_spacing_alias(sim_pair, ref_map):
+    """The depth views the bootstrap keeps (pipeline.bootstrap_submaps) agree with the reference where the later
+    session really is, and see through the reference under a shift of one plant spacing along the row (the alias
+    of a repeating row, registration.free_space_evidence): their poses, camera model and stride are right."""
+    from fruittrack import pipeline
+    from fruittrack.geometry import invert, make_T
+    from fruittrack.io import Sequence
+    from fruittrack.registration import free_space_consistency
+
+    from helpers import gt_T
+
+    cfg = load_config()
+    ref = read_map_output(ref_map)
+    seq = pipeline._open_sequence(sim_pair[1], cfg)
+    _, _, n_frames, _, views = next(pipeline.bootstrap_submaps(seq, cfg, False))
+    anchors_world, _, _ = pipeline.static_anchors(ref, cfg)
+    T_ref_world_from_cur_world = invert(gt_T(sim_pair[0])) @ gt_T(sim_pair[1])
+    T_true = T_ref_world_from_cur_world @ Sequence(sim_pair[1]).gt_poses[0]  # odometry frame = frame 0
+    along_row = invert(gt_T(sim_pair[0]))[:3, 0]  # the scene's x axis in the reference world
+    tol = 1.5 * pipeline.anchor_voxel_sizes_m(cfg, False)[-1]
+    c_true, n_true = free_space_consistency(views, anchors_world, T_true, tol)
+    spacing = cfg.simulation.plant_spacing_m
+    c_alias = [free_space_consistency(views, anchors_world, make_T(None, k * spacing * along_row) @ T_true, tol)[0]
+               for k in (-1, 1)]
+    assert len(views.T_odom_from_cam) >= 10 and n_true > 10000, (len(views.T_odom_from_cam), n_frames, n_true)
+    assert c_true > 0.65 and max(c_alias) < c_true - 0.1, (c_true, c_alias)  # measured 0.74 against 0.53-0.56
