@@ -50,6 +50,8 @@ odometry:
   frame_voxel_size_m: null
   max_points_per_voxel: 5
   local_map_radius_m: 3.0
+  keyframe_distance_m: 0.05
+  keyframe_angle_deg: 3.0
   initial_threshold_m: 0.05
   min_motion_m: 0.001
   max_iterations: 500

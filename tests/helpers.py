@@ -89,9 +89,11 @@ def ate_in_reference_frame(ref_dir, cur_dir, out) -> float:
 
 # ------------------------------------------------------------------------------------------ odometry
 
-# The odometry of the unit tests: the authors' code's settings at a 1 m depth range (voxel 1 cm, ICP source 1.5 cm),
-# no depth-noise weights, plain Gauss-Newton; test_odometry's expectations were measured with these.
+# The odometry of the unit tests: the authors' code's settings at a 1 m depth range (voxel 1 cm, ICP source 1.5 cm,
+# every frame integrated), no depth-noise weights, plain Gauss-Newton; test_odometry's expectations were measured
+# with these.
 ODOMETRY_1M = dict(voxel_size_m=0.01, frame_voxel_size_m=0.015, max_points_per_voxel=5, local_map_radius_m=3.0,
+                   keyframe_distance_m=0.0, keyframe_angle_deg=0.0,
                    initial_threshold_m=0.05, min_motion_m=0.001, max_range_m=1.0, residual="point_to_plane",
                    max_iterations=500, convergence_eps=1e-4, min_eigen_ratio=0.0, depth_noise_base_m=0.0,
                    depth_noise_quadratic_per_m=0.0, min_points=50, min_fitness=0.1, max_correction_m=0.25,

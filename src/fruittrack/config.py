@@ -208,6 +208,15 @@ class OdometryConfig:
     max_points_per_voxel: PosInt = 5
     # The authors' code: local_map_size = 3 * depth_max.
     local_map_radius_m: Pos = 3.0
+    # A frame enters the local map only once the camera has moved keyframe_distance_m or turned keyframe_angle_deg
+    # since the last frame that did (0 and 0: every frame, as KISS-ICP and the authors' code). Every integration
+    # writes that frame's pose error into the map the next frames register against; bounded per metre instead of
+    # per frame, this feedback no longer grows with the frame rate (30 frames/s at 0.1 m/s integrate every 3 mm).
+    # 5 cm is 2.5 map voxels at the 2 m range and 5-12 % of the view's width at 0.4-0.9 m from a row; a 3 degree
+    # turn moves a point 1 m away as far. Lower both for close-up scenes (a view much narrower than 0.5 m). Measured
+    # on the random 6 m rows and TUM fr1/xyz: docs/defaults.md.
+    keyframe_distance_m: NonNeg = 0.05
+    keyframe_angle_deg: NonNeg = 3.0
     # KISS-ICP adaptive threshold sigma (correspondences up to 3 sigma, robust kernel of scale sigma). The
     # authors' code's values (initial 2.0 m, min_motion 0.01 m) are LiDAR-scale: at glasshouse speed almost no model
     # error exceeds 1 cm, so sigma stays ~2 m and nothing is ever rejected. Scaled to a 1 m depth range instead (the

@@ -50,7 +50,8 @@ def make_odometry(cfg: "Config", T_init: np.ndarray | None = None, gate_only: bo
     voxel, frame_voxel = icp_voxel_sizes_m(cfg, gate_only)
     weighted = o.depth_weighting
     return Odometry(
-        MapSettings(voxel, frame_voxel, o.max_points_per_voxel, o.local_map_radius_m),
+        MapSettings(voxel, frame_voxel, o.max_points_per_voxel, o.local_map_radius_m, o.keyframe_distance_m,
+                    o.keyframe_angle_deg),
         ThresholdSettings(o.initial_threshold_m, o.min_motion_m, max_range),
         IcpSettings(o.residual, o.max_iterations, o.convergence_eps, o.min_eigen_ratio,
                     o.depth_noise_base_m if weighted else 0.0, o.depth_noise_quadratic_per_m if weighted else 0.0),

@@ -88,6 +88,7 @@ class Odometry:
         self.last_pose = orthonormalize(T0)
         self.last_delta = np.eye(4)
         self.poses: list[np.ndarray] = []
+        self.T_world_from_keyframe: np.ndarray | None = None  # the last frame integrated into the local map
         self.n_failed = 0  # consecutive failed frames
         self.n_failed_total = 0
         self.stats = {"frames": 0, "main_rebuilds": 0, "static_rebuilds": 0, "queries": 0, "queried_points": 0,
@@ -202,15 +203,16 @@ class Odometry:
         return source, w_noise
 
     def _seen_before(self, source: np.ndarray, guess: np.ndarray) -> np.ndarray | None:
-        """Mask of the source points (base frame, placed by ``guess``) that the previous frame had in view, or None
-        to register them all. The rest is new ground: its nearest map points lie on the map's border, behind, and
-        would pull the estimate back along the motion (the faster the robot, the more of the frame that is). Only
-        without a static map: a reference map also covers what this session has not seen yet."""
-        if self.view is None or not self.poses or self.search.has_static:
+        """Mask of the source points (base frame, placed by ``guess``) that the last integrated frame had in view
+        (the newest ground the local map holds), or None to register them all. The rest is new ground: its nearest
+        map points lie on the map's border, behind, and would pull the estimate back along the motion (the faster
+        the robot, the more of the frame that is). Only without a static map: a reference map also covers what this
+        session has not seen yet."""
+        if self.view is None or self.T_world_from_keyframe is None or self.search.has_static:
             return None
         v = self.view
-        # the previous camera in this frame's base frame as the guess places it: one transform of the points
-        T_base_from_prevcam = invert(guess) @ self.poses[-1] @ v.T_base_from_cam
+        # that camera in this frame's base frame as the guess places it: one transform of the points
+        T_base_from_prevcam = invert(guess) @ self.T_world_from_keyframe @ v.T_base_from_cam
         seen = in_view(source, T_base_from_prevcam, v.K, v.width, v.height, v.depth_min_m, v.depth_max_m)
         return seen if int(seen.sum()) >= max(self.checks.min_points, 1) and not seen.all() else None
 
@@ -240,9 +242,23 @@ class Odometry:
 
     def _accept(self, res: RegistrationResult, frame, guess, T) -> RegistrationResult:
         self.threshold.update(invert(guess) @ T)
-        self._integrate(res, frame, T)
+        if self._is_keyframe(T):
+            self._integrate(res, frame, T)
+        else:
+            self._set_pose(T)
         self.n_failed = 0
         return res
+
+    def _is_keyframe(self, T: np.ndarray) -> bool:
+        """Whether a frame at ``T`` enters the local map: it moved ``keyframe_distance_m`` or turned
+        ``keyframe_angle_deg`` from the last one that did (every frame at 0 and 0). Each integration writes the
+        frame's pose error into the map the next frames register against: bounded per metre, not per frame."""
+        if self.T_world_from_keyframe is None:
+            return True
+        m = self.map_settings
+        d = invert(self.T_world_from_keyframe) @ T
+        return bool(np.linalg.norm(d[:3, 3]) >= m.keyframe_distance_m
+                    or np.degrees(rotation_angle(d[:3, :3])) >= m.keyframe_angle_deg)
 
     def _fail(self, res: RegistrationResult, why: str, frame: tuple | None = None) -> RegistrationResult:
         res.ok = False
@@ -286,6 +302,7 @@ class Odometry:
                                                        workers=self.tuning.workers))
                 self.stats["t_normals"] += time.perf_counter() - t1
         self.local_map.crop(T[:3, 3], self.map_settings.local_map_radius_m)
+        self.T_world_from_keyframe = T.copy()
         self._set_pose(T)
         self.stats["t_integrate"] += time.perf_counter() - t0
 

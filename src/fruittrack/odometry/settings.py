@@ -30,17 +30,22 @@ def _positive(section: str, obj, names: tuple[str, ...]) -> None:
 
 @dataclass(frozen=True)
 class MapSettings:
-    """The local map and the frame's downsampling: map voxel, ICP-source voxel, per-voxel cap, crop radius."""
+    """The local map and the frame's downsampling: map voxel, ICP-source voxel, per-voxel cap, crop radius, and
+    the motion after which a frame is integrated (keyframes; 0 and 0: every frame)."""
 
     voxel_size_m: float
     frame_voxel_size_m: float
     max_points_per_voxel: int
     local_map_radius_m: float
+    keyframe_distance_m: float
+    keyframe_angle_deg: float
 
     def __post_init__(self):
         _positive("odometry", self, ("voxel_size_m", "frame_voxel_size_m", "local_map_radius_m"))
         if self.max_points_per_voxel < 1:
             raise ConfigError("odometry.max_points_per_voxel and odometry.max_iterations must be at least 1")
+        if self.keyframe_distance_m < 0 or self.keyframe_angle_deg < 0:
+            raise ConfigError("odometry.keyframe_distance_m and keyframe_angle_deg: expected >= 0")
         _coerce(self)
 
 
