@@ -294,6 +294,8 @@ monocular:
   box_continuity_min_iou: 0.3
   reidentify: true
   merge_fragments: true
+  reidentify_returning: true
+  returning_max_growth: 0.5
   fruit_sigma_box_fraction: 0.1
   fruits_carry_poses: true
   scale_from: none

@@ -375,6 +375,86 @@ def test_a_fruit_whose_visible_part_jumps_between_two_frames_is_one_landmark_and
     assert st.stats["fragments_joined"] == 0
 
 
+
+def _row_with_a_returning_fruit(reidentify_returning: bool, neighbour_only: bool = False):
+    """A simulated row, as the 6 m rows' duplicates: the camera 0.6 m from the fruits, moving 1.3 cm per frame
+    along the row (13 px per frame); an 8 cm fruit seen through a gap in the leaves in frames 0-11 (its left 40 %),
+    hidden in frames 12-25 (longer than a window of 8 frames), back from frame 26 (emerging from the leaf's edge:
+    its right part first, then whole). Each landmark's point is a surface point of the part it was queried on (the
+    centre of a cut box): 0.6 diameters apart. With ``neighbour_only`` the returning landmark is a touching
+    neighbour instead (one diameter to the right, the same views). Returns the loop's state after the joining
+    steps of the video's end, and the two landmarks."""
+    from dataclasses import replace
+
+    from fruittrack.config import Config
+    from fruittrack.monocular.loop import WindowedSfM
+    from fruittrack.monocular.pipeline import loop_params
+
+    n, diameter = 40, 0.08
+    poses = []
+    for k in range(n):
+        T = np.eye(4)
+        T[:3, 3] = -np.array([0.013 * k, 0.0, 0.0])
+        poses.append(T)
+    st = WindowedSfM(K, 640, 480, None, replace(loop_params(Config()), reidentify_returning=reidentify_returning))
+    st.poses = dict(enumerate(poses))
+    st.frames_seen = list(range(n))
+    fruit = np.array([0.24, 0.0, 0.6])
+
+    def landmark(frames, center, point_offset, cut):
+        lm = st._new_landmark(True)
+        lm.X = center + np.asarray(point_offset) * diameter
+        for f in frames:
+            box = sfm.sphere_boxes(K, np.array([poses[f]]), center, diameter / 2)[0][0]
+            lm.boxes[f], lm.scores[f] = cut(box, f - frames[0]), 1.0
+            lm.obs[f] = sfm.project_points(K, poses[f], lm.X[None])[0][0]
+        return lm
+
+    def left_part(box, k):  # the gap in the leaves shows the fruit's left 40 %
+        return np.r_[box[0], box[1], box[0] + 0.4 * (box[2] - box[0]), box[3]]
+
+    def emerging(box, k):  # the leaf's edge uncovers the fruit from its right side, 13 px a frame
+        return np.r_[max(box[0], box[2] - 13.0 * (k + 1)), box[1:]]
+
+    a = landmark(range(0, 12), fruit, (-0.3, 0.0, -0.4), left_part)
+    back = fruit + [diameter, 0.0, 0.0] if neighbour_only else fruit
+    b = landmark(range(26, 40), back, (0.3, 0.0, -0.4), emerging)
+    st._merge_fragments()
+    if st.p.reidentify_returning:
+        st._join_returning()
+    return st, a, b
+
+
+def test_a_fruit_hidden_for_longer_than_a_window_is_counted_once_and_a_touching_neighbour_is_not_joined():
+    """The 6 m rows' duplicates (session 9: 2-7 a row with GT boxes): a fruit hidden behind leaves for longer than
+    a window came back as a new landmark, and the points, surface points of the parts seen, as far apart as a
+    touching neighbour's, kept the joining rules from reaching it. One sphere holds the boxes of both landmarks,
+    no larger than the whole fruit's own: one fruit, one id. A touching neighbour in the same views needs a sphere
+    holding both fruits: two fruits."""
+    v_min = MonocularConfig().min_frames_per_fruit
+    st, a, b = _row_with_a_returning_fruit(reidentify_returning=False)  # the old code: counted twice
+    assert len(st._result().fruits) == 2 and st.stats["fragments_joined"] == 0
+    st, a, b = _row_with_a_returning_fruit(reidentify_returning=True)
+    fruits = st._result().fruits
+    assert len(fruits) == 1 and fruits[0] is a and set(a.boxes) == set(range(0, 12)) | set(range(26, 40))
+    assert not b.boxes and st.stats["returning_fruits_joined"] == 1 and len(a.boxes) >= v_min
+    st, a, b = _row_with_a_returning_fruit(reidentify_returning=True, neighbour_only=True)
+    assert len(st._result().fruits) == 2 and st.stats["returning_fruits_joined"] == 0
+    assert set(a.boxes) == set(range(0, 12)) and set(b.boxes) == set(range(26, 40))
+
+
+def test_the_sphere_fitted_to_the_boxes_of_a_fruit_is_its_centre_and_size_whatever_part_the_boxes_show():
+    poses, _ = _scene(n_cams=12)
+    center, radius = np.array([0.6, 0.1, 2.0]), 0.04
+    boxes, _ = sfm.sphere_boxes(K, poses, center, radius)
+    uv, _ = sfm.project_points(K, poses[0], center[None])
+    assert boxes[0, 0] < uv[0, 0] < boxes[0, 2] and boxes[0, 1] < uv[0, 1] < boxes[0, 3]
+    cut = boxes.copy()
+    cut[::2, 0] = (cut[::2, 0] + cut[::2, 2]) / 2  # every other view shows the right half only
+    for b in (boxes, cut):
+        X, r = sfm.fit_sphere_to_boxes(K, poses, b, center + [0.03, -0.02, 0.1])
+        assert np.linalg.norm(X - center) < 0.1 * radius and abs(r - radius) < 0.05 * radius
+
 @pytest.mark.slow
 def test_seed_5_row_with_gt_boxes_counts_its_fruits_once(tmp_path):
     """End to end on bench_track_video.py's seed-5 row (2 m, 150 frames, GT boxes): GT fruit 29, seen through

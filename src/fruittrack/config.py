@@ -798,6 +798,15 @@ class MonocularConfig:
     # in the median frame, within half the fruit's extent of the other's box centre: the box diagonal, or the
     # fruit's diameter from its largest box when larger).
     merge_fragments: bool = True
+    # Re-identify a fruit that returns after an occlusion as a new landmark (after the video, once the poses are
+    # final): two fruit landmarks never in boxes of the same frame are one fruit when one sphere holds the boxes of
+    # both (the smallest sphere whose image contains each box: the fruit's centre and size, whatever part of it a box
+    # shows) and its radius exceeds the larger one's own sphere by at most returning_max_growth times the smaller
+    # one's radius. Geometric, not tuned: the boxes of one fruit lie inside its sphere (growth 0, up to box noise and
+    # the fruit's shape); the smallest sphere around two disjoint balls (a touching neighbour, or a part of it) has at
+    # least the sum of their radii (growth >= 1); 0.5 is halfway.
+    reidentify_returning: bool = True
+    returning_max_growth: Annotated[float, Range(0, None)] = 0.5
     # Noise of a fruit observation (its tracked point or box centre standing for the fruit's centre) as a fraction of
     # its box diagonal: a leaf over part of the fruit moves the box centre by up to ~1/3 of the box, i.e. 3 sigma.
     # A fruit no point explains to triangulation_max_error_px pixels gets a loose point within that many sigmas

@@ -1,7 +1,11 @@
 """After the last window (the CoTracker fruit-tracking paper, Sec. 2.8): fruit landmarks that are fragments of one
-fruit are joined (step 5 of the loop in loop.py)."""
+fruit are joined (step 5 of the loop in loop.py): by their points and boxes (:meth:`FragmentJoining._merge_fragments`),
+then a fruit that returns after an occlusion by one sphere holding the boxes of both (re-identification,
+:meth:`FragmentJoining._join_returning`)."""
 
 from __future__ import annotations
+
+from typing import Optional
 
 import numpy as np
 
@@ -56,17 +60,100 @@ class FragmentJoining:
                 ok[j] = self._boxes_continue(cand[j], lm_b)
             if not ok.any():
                 continue
-            best = cand[int(np.argmin(np.where(ok, score, np.inf)))]
-            best.boxes.update(lm_b.boxes)
-            best.scores.update(lm_b.scores)
-            best.obs.update({f: x for f, x in lm_b.obs.items() if f not in best.obs})
-            for a in self.assign.values():
-                for b, lid in list(a.items()):
-                    if lid == lm_b.id:
-                        a[b] = best.id
-            lm_b.boxes, lm_b.scores = {}, {}
+            self._absorb(cand[int(np.argmin(np.where(ok, score, np.inf)))], lm_b)
             joined += 1
         self.stats["fragments_joined"] = joined
+
+    def _absorb(self, a: Landmark, b: Landmark) -> None:
+        """``b`` is a fragment of ``a``'s fruit: its boxes (and the frames' box assignments) go to ``a``, its
+        observations where ``a`` has none; ``b`` is left without boxes (no fruit)."""
+        a.boxes.update(b.boxes)
+        a.scores.update(b.scores)
+        a.obs.update({f: x for f, x in b.obs.items() if f not in a.obs})
+        for assigned in self.assign.values():
+            for box, lid in list(assigned.items()):
+                if lid == b.id:
+                    assigned[box] = a.id
+        b.boxes, b.scores = {}, {}
+
+    def _fruit_sphere(self, lm: Landmark) -> Optional[tuple[np.ndarray, float]]:
+        """The smallest sphere whose image contains all of ``lm``'s boxes in posed frames
+        (:func:`sfm.fit_sphere_to_boxes`, from its point), or None without a point or with fewer than two such
+        boxes (one view leaves the depth to the start point)."""
+        from . import sfm
+
+        fs = [f for f in lm.boxes if f in self.poses]
+        if lm.X is None or len(fs) < 2:
+            return None
+        Ts = np.array([self.poses[f] for f in fs])
+        return sfm.fit_sphere_to_boxes(self.K, Ts, np.array([lm.boxes[f] for f in fs]), lm.X)
+
+    def _join_returning(self) -> None:
+        """Re-identification of a returning fruit against the fruits already placed (the CoTracker fruit-tracking
+        paper, Sec. 2.6: a landmark keeps its id through an occlusion; Sec. 2.8), after the SfM and
+        :meth:`_merge_fragments`. A fruit hidden behind leaves for longer than a window comes back as a new
+        landmark whose tracked point, like the old one's, lies anywhere on the fruit (a surface point queried at
+        the centre of a cut box, or a loose point from wandering box centres): two points of one fruit can be a
+        diameter apart, as far as a touching neighbour's, so the points cannot tell them apart.
+
+        The boxes can: each landmark gets the smallest sphere whose image holds all its boxes
+        (:meth:`_fruit_sphere`), the fruit's centre and size whatever part of it each box shows. Two landmarks
+        never in boxes of the same frame, near in the images, are one fruit when one sphere holds the boxes of
+        both and its radius exceeds the larger one's by at most ``returning_max_growth`` times the smaller one's.
+        Why that bound: the boxes of one fruit lie inside its sphere, so the joint sphere is the larger one
+        (growth 0, up to the box noise and the fruit's shape), while the smallest sphere around two disjoint balls
+        has at least the sum of their radii (growth >= 1): a touching neighbour, or any part of it, lies outside
+        the fruit. The pair that grows least is joined first (into the one seen first), its sphere fitted again,
+        until no pair is within the bound."""
+        from . import sfm
+
+        fruits = [lm for lm in self.landmarks.values() if lm.fruit and lm.boxes]
+        spheres = {lm.id: sp for lm in fruits if (sp := self._fruit_sphere(lm)) is not None}
+        frames = {lm.id: set(lm.boxes) for lm in fruits}
+        growth: dict = {}  # (id, id) -> growth of the joint sphere (cache; cleared for a landmark that changed)
+
+        def pair_growth(a: Landmark, b: Landmark) -> float:
+            (Xa, ra), (Xb, rb) = spheres[a.id], spheres[b.id]
+            fs = [f for f in (*a.boxes, *b.boxes) if f in self.poses]
+            lm_of = {f: (a if f in a.boxes else b) for f in fs}
+            joint = sfm.fit_sphere_to_boxes(self.K, np.array([self.poses[f] for f in fs]),
+                                            np.array([lm_of[f].boxes[f] for f in fs]), (Xa + Xb) / 2)
+            return np.inf if joint is None else (joint[1] - max(ra, rb)) / min(ra, rb)
+
+        joined = 0
+        while True:
+            live = [lm for lm in fruits if lm.id in spheres]
+            C = np.array([spheres[lm.id][0] for lm in live]).reshape(-1, 3)
+            diameter = 2 * np.array([spheres[lm.id][1] for lm in live])
+            # Only saves fits, the joint sphere decides: in each frame of one landmark, the centre of its box (of a
+            # part of the fruit) lies within the fruit's radius of the fruit's centre; pairs within a diameter (in
+            # the median frame of either: the depth of a sphere is its least certain coordinate, the image
+            # position its best) are fitted.
+            dist = np.array([self._box_distances(C, lm, diameter) for lm in live])  # [b, a]: a's centre, b's boxes
+            near = np.triu(np.minimum(dist, dist.T) <= 1.0, k=1)
+            best = (self.p.returning_max_growth, None)
+            for i, j in zip(*np.nonzero(near)):
+                a, b = live[i], live[j]
+                if not frames[a.id] & frames[b.id]:
+                    key = (a.id, b.id)
+                    if key not in growth:
+                        growth[key] = pair_growth(a, b)
+                    if growth[key] <= best[0]:
+                        best = (growth[key], (a, b))
+            if best[1] is None:
+                break
+            a, b = sorted(best[1], key=lambda lm: (min(lm.boxes), lm.id))
+            self._absorb(a, b)
+            frames[a.id] |= frames.pop(b.id)
+            spheres.pop(b.id)
+            sp = self._fruit_sphere(a)
+            if sp is None:
+                spheres.pop(a.id)
+            else:
+                spheres[a.id] = sp
+            growth = {k: v for k, v in growth.items() if a.id not in k and b.id not in k}
+            joined += 1
+        self.stats["returning_fruits_joined"] = joined
 
     def _boxes_continue(self, a: Landmark, b: Landmark) -> bool:
         """True when ``b``'s first box is in the frame right after ``a``'s last box (both posed) and continues it:

@@ -25,8 +25,10 @@ its box (Sec. 2.7 uses box centres: the centre of a box cut by the image border 
 fruit, a tracked point does not); generic landmarks are observed at their tracked points. Poses are resected from
 observations, and within a window from the generic tracks (fruit tracks get their observations after the boxes
 are assigned). After the last window (Sec. 2.8), fruit landmarks that are fragments of one
-fruit (never in a box in the same frame, and one's 3D point projects into the other's boxes) are joined, and fruit
-landmarks in fewer than V_min boxes are dropped. A fruit id is a landmark id.
+fruit (never in a box in the same frame, and one's 3D point projects into the other's boxes) are joined, then a
+fruit that returned after an occlusion as a new landmark is re-identified (one sphere holds the boxes of both
+landmarks, hardly larger than either's own), and fruit landmarks in fewer than V_min boxes are dropped. A fruit
+id is a landmark id.
 
 The state of one video is :class:`WindowedSfM` (this module: the window, steps 1 and 2, and the end); step 3 is in
 association.py, the SfM of steps 2 and 4 in reconstruction.py, the joining in fragments.py.
@@ -93,6 +95,8 @@ class LoopParams:
     fruit_sigma_box_fraction: float
     fruits_carry_poses: bool
     box_continuity_min_iou: float
+    reidentify_returning: bool
+    returning_max_growth: float
     seed: int = 0
 
 
@@ -252,6 +256,8 @@ class WindowedSfM(BoxAssociation, Reconstruction, FragmentJoining):
         with self._time("association"):
             if self.p.merge_fragments:
                 self._merge_fragments()
+            if self.p.reidentify_returning:
+                self._join_returning()
         return self._result()
 
     def _result(self) -> "VideoResult":

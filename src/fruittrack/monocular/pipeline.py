@@ -85,7 +85,7 @@ def loop_params(cfg: Config):
                       m.triangulation_max_error_px, m.ba_interval_windows, m.ba_local_windows, m.ba_loss,
                       m.ba_loss_scale_px, m.ba_max_evaluations, m.ba_final_max_evaluations, m.reidentify,
                       m.merge_fragments, m.fruit_sigma_box_fraction, m.fruits_carry_poses,
-                      m.box_continuity_min_iou, int(cfg.seed))
+                      m.box_continuity_min_iou, m.reidentify_returning, m.returning_max_growth, int(cfg.seed))
 
 
 def run_track_video(seq: Path, out: Path, cfg: Config, overwrite: bool = False,

@@ -86,6 +86,62 @@ def ray_angle_deg(poses: list, X: np.ndarray) -> float:
     return float(np.degrees(np.arccos(cosang.min())))
 
 
+def sphere_boxes(K: np.ndarray, T_cam_from_world: np.ndarray, center: np.ndarray,
+                 radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding boxes ``(F,4)`` xyxy of the image of a sphere in the cameras ``T_cam_from_world (F,4,4)``, and the
+    depths ``(F,)`` of its centre. Exact for a pinhole camera (the outline of a sphere off the optical axis is an
+    ellipse, wider than ``f r / z``): the left and right sides are the images of the two planes through the optical
+    centre that contain the camera's y axis and touch the sphere, at the angles ``atan2(x, z) +- asin(r /
+    hypot(x, z))``; the top and bottom likewise about the x axis. A camera inside the sphere is clipped to a
+    sphere that just misses it."""
+    Xc = np.einsum("fij,j->fi", T_cam_from_world[:, :3, :3], center) + T_cam_from_world[:, :3, 3]
+    z = Xc[:, 2]
+    sides = []
+    for a, focal, c in ((Xc[:, 0], K[0, 0], K[0, 2]), (Xc[:, 1], K[1, 1], K[1, 2])):
+        rho = np.maximum(np.hypot(a, z), 1e-12)
+        axis, half = np.arctan2(a, z), np.arcsin(np.clip(radius / rho, 0.0, 0.999))
+        sides.append((c + focal * np.tan(axis - half), c + focal * np.tan(axis + half)))
+    (u0, u1), (v0, v1) = sides
+    return np.stack([u0, v0, u1, v1], axis=1), z
+
+
+# Weight of the sphere's image radius (pixels) against the boxes' parts outside its image (pixels) in
+# fit_sphere_to_boxes: it only makes the smallest containing sphere the unique optimum; any small weight gives
+# the same sphere to a small fraction of a pixel.
+_SPHERE_SHRINK_WEIGHT = 0.05
+
+
+def fit_sphere_to_boxes(K: np.ndarray, T_cam_from_world: np.ndarray, boxes: np.ndarray, X0: np.ndarray,
+                        max_evaluations: int = 100) -> Optional[tuple[np.ndarray, float]]:
+    """The smallest sphere ``(center (3,), radius)`` whose image's bounding box (:func:`sphere_boxes`) contains
+    every box ``(F,4)`` xyxy of one fruit seen from the cameras ``T_cam_from_world (F,4,4)``, from the start
+    point ``X0``. A box of any visible part of a fruit lies inside the bounding box of the fruit's image, and the
+    boxes of the whole fruit touch it, so the sphere is the fruit's centre and size whatever part of it each box
+    shows (unlike a tracked point or a box centre, which lie anywhere on the fruit). Least squares over the
+    centre and the log radius: the boxes' parts outside the sphere's image (pixels, zero inside) and a small
+    weight on its image radius. None when ``X0`` is behind a camera or the solve leaves the cameras' front."""
+    from scipy.optimize import least_squares
+
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    z0 = (np.einsum("fij,j->fi", T_cam_from_world[:, :3, :3], X0) + T_cam_from_world[:, :3, 3])[:, 2]
+    if len(boxes) == 0 or (z0 <= 0).any():
+        return None
+    side = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+    r0 = max(float(np.max(side * z0)) / (2 * K[0, 0]), 1e-9)
+
+    def residuals(p):
+        S, z = sphere_boxes(K, T_cam_from_world, p[:3], float(np.exp(p[3])))
+        outside = np.maximum(0.0, np.c_[S[:, :2] - boxes[:, :2], boxes[:, 2:] - S[:, 2:]])
+        radius_px = K[0, 0] * np.exp(p[3]) / np.maximum(z, 1e-9)
+        return np.r_[outside.ravel(), _SPHERE_SHRINK_WEIGHT * radius_px]
+
+    res = least_squares(residuals, np.r_[X0, np.log(r0)], method="trf", max_nfev=max_evaluations)
+    X, r = res.x[:3], float(np.exp(res.x[3]))
+    if not np.isfinite(res.x).all() or (sphere_boxes(K, T_cam_from_world, X, r)[1] <= r).any():
+        return None
+    return X, r
+
+
 # --------------------------------------------------------------------------------------------- init and PnP
 
 
