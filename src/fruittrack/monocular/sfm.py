@@ -94,15 +94,38 @@ def sphere_boxes(K: np.ndarray, T_cam_from_world: np.ndarray, center: np.ndarray
     centre that contain the camera's y axis and touch the sphere, at the angles ``atan2(x, z) +- asin(r /
     hypot(x, z))``; the top and bottom likewise about the x axis. A camera inside the sphere is clipped to a
     sphere that just misses it."""
-    Xc = np.einsum("fij,j->fi", T_cam_from_world[:, :3, :3], center) + T_cam_from_world[:, :3, 3]
+    return _sphere_sides(K, T_cam_from_world, center, radius)[:2]
+
+
+def _sphere_sides(K: np.ndarray, Ts: np.ndarray, center: np.ndarray, radius: float, jacobian: bool = False):
+    """:func:`sphere_boxes`, and with ``jacobian`` also the derivatives ``(F,4,4)`` of the four sides with respect
+    to the centre (3) and the log radius."""
+    R, Xc = Ts[:, :3, :3], np.einsum("fij,j->fi", Ts[:, :3, :3], center) + Ts[:, :3, 3]
     z = Xc[:, 2]
-    sides = []
-    for a, focal, c in ((Xc[:, 0], K[0, 0], K[0, 2]), (Xc[:, 1], K[1, 1], K[1, 2])):
-        rho = np.maximum(np.hypot(a, z), 1e-12)
-        axis, half = np.arctan2(a, z), np.arcsin(np.clip(radius / rho, 0.0, 0.999))
-        sides.append((c + focal * np.tan(axis - half), c + focal * np.tan(axis + half)))
+    sides, derivs = [], []
+    for k in (0, 1):
+        a, focal, c = Xc[:, k], K[k, k], K[k, 2]
+        rho2 = np.maximum(a * a + z * z, 1e-24)
+        ratio = radius / np.sqrt(rho2)
+        s = np.clip(ratio, 0.0, 0.999)
+        axis, half = np.arctan2(a, z), np.arcsin(s)
+        lo, hi = axis - half, axis + half
+        sides.append((c + focal * np.tan(lo), c + focal * np.tan(hi)))
+        if jacobian:
+            free = ratio < 0.999
+            inv = np.where(free, 1.0 / np.sqrt(1.0 - s * s), 0.0)
+            d_axis = (z[:, None] * R[:, k] - a[:, None] * R[:, 2]) / rho2[:, None]
+            d_half = (-s * inv / rho2)[:, None] * (a[:, None] * R[:, k] + z[:, None] * R[:, 2])
+            d_half_log_r = s * inv
+            g_lo, g_hi = focal / np.cos(lo) ** 2, focal / np.cos(hi) ** 2
+            derivs.append((np.c_[g_lo[:, None] * (d_axis - d_half), -g_lo * d_half_log_r],
+                           np.c_[g_hi[:, None] * (d_axis + d_half), g_hi * d_half_log_r]))
     (u0, u1), (v0, v1) = sides
-    return np.stack([u0, v0, u1, v1], axis=1), z
+    S = np.stack([u0, v0, u1, v1], axis=1)
+    if not jacobian:
+        return S, z, None
+    (du0, du1), (dv0, dv1) = derivs
+    return S, z, np.stack([du0, dv0, du1, dv1], axis=1)
 
 
 # Weight of the sphere's image radius (pixels) against the boxes' parts outside its image (pixels) in
@@ -129,13 +152,25 @@ def fit_sphere_to_boxes(K: np.ndarray, T_cam_from_world: np.ndarray, boxes: np.n
     side = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
     r0 = max(float(np.max(side * z0)) / (2 * K[0, 0]), 1e-9)
 
-    def residuals(p):
-        S, z = sphere_boxes(K, T_cam_from_world, p[:3], float(np.exp(p[3])))
-        outside = np.maximum(0.0, np.c_[S[:, :2] - boxes[:, :2], boxes[:, 2:] - S[:, 2:]])
-        radius_px = K[0, 0] * np.exp(p[3]) / np.maximum(z, 1e-9)
-        return np.r_[outside.ravel(), _SPHERE_SHRINK_WEIGHT * radius_px]
+    sign = np.array([1.0, 1.0, -1.0, -1.0])  # the box's parts beyond the left, top, right, bottom sides
 
-    res = least_squares(residuals, np.r_[X0, np.log(r0)], method="trf", max_nfev=max_evaluations)
+    def outside(S):
+        return np.c_[S[:, :2] - boxes[:, :2], boxes[:, 2:] - S[:, 2:]]
+
+    def residuals(p):
+        S, z, _ = _sphere_sides(K, T_cam_from_world, p[:3], float(np.exp(p[3])))
+        radius_px = K[0, 0] * np.exp(p[3]) / np.maximum(z, 1e-9)
+        return np.r_[np.maximum(0.0, outside(S)).ravel(), _SPHERE_SHRINK_WEIGHT * radius_px]
+
+    def jacobian(p):
+        r = float(np.exp(p[3]))
+        S, z, dS = _sphere_sides(K, T_cam_from_world, p[:3], r, jacobian=True)
+        J_out = ((outside(S) > 0) * sign)[..., None] * dS
+        zs = np.maximum(z, 1e-9)
+        J_shrink = _SPHERE_SHRINK_WEIGHT * K[0, 0] * r * np.c_[-T_cam_from_world[:, 2, :3] / zs[:, None] ** 2, 1 / zs]
+        return np.vstack([J_out.reshape(-1, 4), J_shrink])
+
+    res = least_squares(residuals, np.r_[X0, np.log(r0)], jac=jacobian, method="trf", max_nfev=max_evaluations)
     X, r = res.x[:3], float(np.exp(res.x[3]))
     if not np.isfinite(res.x).all() or (sphere_boxes(K, T_cam_from_world, X, r)[1] <= r).any():
         return None
