@@ -123,6 +123,8 @@ class FragmentJoining:
         joined = 0
         while True:
             live = [lm for lm in fruits if lm.id in spheres]
+            if len(live) < 2:
+                break
             C = np.array([spheres[lm.id][0] for lm in live]).reshape(-1, 3)
             diameter = 2 * np.array([spheres[lm.id][1] for lm in live])
             # Only saves fits, the joint sphere decides: in each frame of one landmark, the centre of its box (of a
