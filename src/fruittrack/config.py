@@ -248,10 +248,10 @@ class OdometryConfig:
     # frame's radius) is below this fraction of the largest get no update and keep the guess, e.g. along a flat wall
     # of leaves. 0 = plain Gauss-Newton.
     min_eigen_ratio: Annotated[float, Range(0, 1, hi_open=True)] = 0.002
-    # Register only the points the previous frame had in its image and depth range. The rest is ground the map
-    # has not seen: its nearest map points lie on the map's border, behind it, and pull the estimate back along
-    # the motion, more so the more the camera moves per frame (measured: docs/defaults.md). Everything is still
-    # integrated. Ignored while a reference map is registered against (it covers that ground too).
+    # Register only the points the last integrated frame (keyframe) had in its image and depth range. The rest is
+    # ground the map has not seen: its nearest map points lie on the map's border, behind it, and pull the
+    # estimate back along the motion, more so the more the camera moves per frame (measured: docs/defaults.md).
+    # Ignored while a reference map is registered against (it covers that ground too).
     seen_points_only: bool = True
 
 
