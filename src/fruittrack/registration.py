@@ -12,7 +12,8 @@ from *submaps*, never from a single frame:
    constrain all six degrees of freedom), then that submap is registered to the reference's static anchors, coarse
    to fine with a robust kernel (:func:`register_submap`). The paper's same-start guess is refined first; a search
    over start offsets (:func:`search_alignment`) and, where it helps, FPFH global registration give competing
-   hypotheses, and the fruits seen decide among near-equal fits (:func:`fruit_evidence`). The best fit wins; an
+   hypotheses, and the fruits seen decide among near-equal fits (:func:`fruit_evidence`), else the free space the
+   current camera saw through (:func:`free_space_evidence`). The best fit wins; an
    alternative almost as good but elsewhere (a plant spacing along the row) makes the bootstrap *ambiguous*
    (:class:`AmbiguousAlignmentError`): ``pipeline.register_bootstrap`` then grows the submap (up to
    ``alignment.bootstrap_max_m``) and refuses the session only when it stays ambiguous.
@@ -507,7 +508,8 @@ def fruit_evidence(res: SearchResult, submap_odom, anchors: AnchorMap, fruits_od
 class DepthViews:
     """Depth images of a submap's frames for :func:`free_space_consistency`: ``T_odom_from_cam (V,4,4)``,
     ``depth_m (V,h,w)`` (every ``stride``-th pixel of the frame; 0 where nothing was measured), the frame's camera
-    matrix ``K``, the depth range the ICP trusts and the depth noise sigma(z) = base + quadratic z^2 (``odometry.*``)."""
+    matrix ``K``, the depth range the ICP trusts and the depth noise sigma(z) = base + quadratic z^2
+    (``odometry.*``)."""
 
     T_odom_from_cam: np.ndarray
     depth_m: np.ndarray
