@@ -241,8 +241,23 @@ def register_submap(source, anchors: AnchorMap, T_guess: np.ndarray, *, first_le
     """Register ``source`` (a submap, ``points (N,3)`` in its odometry frame, or its :class:`SubmapSamples`) to
     ``anchors``, coarse to fine, from ``T_guess`` (anchors' frame from source frame). Correspondences reach three
     voxels of each level and the robust kernel's scale is one voxel; the fitness is measured at 1.5 finest
-    voxels."""
+    voxels.
+
+    The coarsest level widens the basin, but where little of the submap is static (fitness 0.2-0.3: soil, most
+    leaves redrawn) its minimum can lie a few degrees off the finer levels' and they do not climb back (a hard
+    simulated row: 4.9 deg at fitness 0.233 from the true pose, 0.8 deg at 0.258 without the coarsest level). So
+    the refinement from the second level is tried too, and the fit with the higher fitness is kept."""
     samples = _samples(source, anchors)
+    fit = _coarse_to_fine(samples, anchors, T_guess, first_level, iterations, min_eigen_ratio)
+    if first_level == 0 and len(anchors.levels) > 1:
+        finer = _coarse_to_fine(samples, anchors, T_guess, 1, iterations, min_eigen_ratio)
+        if finer.fitness > fit.fitness:
+            fit = finer
+    return fit
+
+
+def _coarse_to_fine(samples: SubmapSamples, anchors: AnchorMap, T_guess: np.ndarray, first_level: int,
+                    iterations: int, min_eigen_ratio: float) -> SubmapFit:
     T = np.asarray(T_guess, dtype=np.float64).copy()
     n_deg = 0
     src = samples.points
