@@ -38,9 +38,11 @@ share the anchor map and the fit types, and read best as one story.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -466,13 +468,21 @@ class Settings:
     seed: int
 
 
-def fruit_evidence(res: SearchResult, submap_odom, anchors: AnchorMap, fruits_odom: np.ndarray | None,
+def refined_alternatives(res: SearchResult, samples: SubmapSamples, anchors: AnchorMap) -> list[SubmapFit]:
+    """``res``'s distinct alternatives refined again from the second level (from their basins, not the coarse
+    search's), in their order: the rivals :func:`fruit_evidence` and :func:`free_space_evidence` weigh."""
+    first = 1 if len(anchors.levels) > 1 else 0
+    return [register_submap(samples, anchors, T, first_level=first) for T in res.alternative_transforms]
+
+
+def fruit_evidence(res: SearchResult, alternatives: Callable[[], list[SubmapFit]], fruits_odom: np.ndarray | None,
                    ref_fruits_world: np.ndarray | None, rival_share: float, fitness_share: float = 0.75,
                    gate_m: float = 0.1, min_fruits: int = 5) -> tuple[SearchResult, dict]:
     """Among the fits within ``fitness_share`` of the chosen one's geometric fitness (it and every distinct
-    refined hypothesis), take the one whose fruit observations lie nearest the reference's fruits: the
-    median distance to the nearest reference fruit, capped at ``gate_m`` (fruits move a few cm between visits, a
-    plant spacing is 25-60 cm). Keeps the geometric choice unless another one is better by a third.
+    hypothesis refined again: ``alternatives()``, :func:`refined_alternatives`), take the one whose fruit
+    observations lie nearest the reference's fruits: the median distance to the nearest reference fruit, capped at
+    ``gate_m`` (fruits move a few cm between visits, a plant spacing is 25-60 cm). Keeps the geometric choice
+    unless another one is better by a third.
 
     The choice is *resolved* when each rival is ruled out by one of the two cues: its fruits lie farther by half
     again, or its geometric fitness is below ``rival_share`` (``alignment.max_ambiguity``) of the choice's. A
@@ -489,11 +499,7 @@ def fruit_evidence(res: SearchResult, submap_odom, anchors: AnchorMap, fruits_od
         return float(np.median(np.minimum(d, gate_m)))
 
     chosen = res.fit
-    cands = [chosen]
-    for T in res.alternative_transforms:
-        f = register_submap(submap_odom, anchors, T, first_level=1 if len(anchors.levels) > 1 else 0)
-        if f.fitness >= fitness_share * chosen.fitness:
-            cands.append(f)
+    cands = [chosen] + [f for f in alternatives() if f.fitness >= fitness_share * chosen.fitness]
     scores = [score(f.T_target_from_source) for f in cands]
     info["median_distance_m"] = [round(x, 4) for x in scores]
     k = int(np.argmin(scores))
@@ -569,8 +575,8 @@ def free_space_consistency(views: DepthViews, points_ref: np.ndarray, T_ref_from
     return (1.0 - through / n if n else 1.0), n
 
 
-def free_space_evidence(res: SearchResult, samples: SubmapSamples, anchors: AnchorMap, views: DepthViews,
-                        rival_share: float, min_checked: int = 500) -> tuple[SearchResult, dict]:
+def free_space_evidence(res: SearchResult, alternatives: Callable[[], list[SubmapFit]], anchors: AnchorMap,
+                        views: DepthViews, rival_share: float, min_checked: int = 500) -> tuple[SearchResult, dict]:
     """Where the fitness and the fruits leave a bootstrap ambiguous, let the current camera's free space decide.
     Among the chosen fit and its rivals (distinct fits whose geometric fitness reaches ``rival_share``,
     ``alignment.max_ambiguity``, of the choice's) the one with the best two-way score, fitness x
@@ -581,8 +587,7 @@ def free_space_evidence(res: SearchResult, samples: SubmapSamples, anchors: Anch
     A = anchors.levels[-1][0]
     sep = (3.0 * anchors.voxel_sizes_m[-1], 3.0)  # distinct fits, as in _choose
     cands = [res.fit]
-    for T in res.alternative_transforms:
-        f = register_submap(samples, anchors, T, first_level=1 if len(anchors.levels) > 1 else 0)
+    for f in alternatives():
         if f.fitness >= rival_share * res.fit.fitness and \
                 _distinct([f.T_target_from_source], [c.T_target_from_source for c in cands], 1, *sep):
             cands.append(f)  # (a rival refined into the basin of one already taken is that one)
@@ -622,12 +627,15 @@ def bootstrap(submap_odom: np.ndarray, near: np.ndarray | None, anchors: AnchorM
     samples = SubmapSamples(submap_odom, anchors.voxel_sizes_m)
     res = search_alignment(samples, anchors, T_guess, s, fruits_odom=fruits_odom, ref_fruits_world=ref_fruits_world,
                            pivot_world=T_guess[:3, 3])  # the odometry frame's origin: the robot at frame 0
-    res, fruit_info = fruit_evidence(res, samples, anchors, fruits_odom, ref_fruits_world, s.max_ambiguity)
+    # the alternatives refined once, when a cue first needs them (the free space only weighs a choice the fruits
+    # left in place, so both see the same search result's alternatives)
+    alternatives = functools.cache(functools.partial(refined_alternatives, res, samples, anchors))
+    res, fruit_info = fruit_evidence(res, alternatives, fruits_odom, ref_fruits_world, s.max_ambiguity)
     log.debug("bootstrap fruit evidence: %s; alternatives %s", fruit_info, res.alternatives)
     ambiguous = res.ambiguity >= s.max_ambiguity and not fruit_info.get("resolved")
     free_info = None
     if ambiguous and views is not None and res.method != "fruits":  # (a choice the fruits moved stays as it is)
-        res, free_info = free_space_evidence(res, samples, anchors, views, s.max_ambiguity)
+        res, free_info = free_space_evidence(res, alternatives, anchors, views, s.max_ambiguity)
         log.debug("bootstrap free-space evidence: %s", free_info)
         ambiguous = not free_info["resolved"]
     f = res.fit
