@@ -353,5 +353,6 @@ quantize:
   calibration_frames: 16
   calibration: minmax
   per_channel: true
+  fp32_first_last: true
   fit_input_to_frames: false
   min_fruit_px: 0.0

@@ -1,5 +1,5 @@
 """``fruittrack quantize`` (segmentation/onnx_yolo/quantize.py): the input-size rewrite, the FP32 decode tail, the
-input size rule and the command end to end on the shared apple model."""
+first and last convolutions kept FP32, the input size rule and the command end to end on the shared apple model."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from fruittrack.cli import main  # noqa: E402
 from fruittrack.config import Config, OnnxConfig  # noqa: E402
 from fruittrack.io import read_rgb  # noqa: E402
 from fruittrack.segmentation.onnx_yolo.quantize import (anchor_grid, calibration_indices, decode_tail,  # noqa: E402
-                                                        input_size_for, quantize_model)
+                                                        first_last_convs, input_size_for, quantize_model)
 
 MODEL = MODELS / "apple_yolov8n_seg.onnx"
 ORCHARD = DATA / "grap_orchard" / "t121804"
@@ -49,6 +49,93 @@ def test_anchor_grid_is_the_exported_one_and_the_decode_tail_stays_fp32():
     assert "/model.22/dfl/conv/Conv" in tail  # the DFL's fixed expectation
     convs = [n.name for n in m.graph.node if n.op_type == "Conv" and "dfl" not in n.name]
     assert convs and not tail & set(convs)  # every learnt convolution is quantised
+
+
+def test_first_and_last_convolutions_are_found_from_the_graph():
+    """A small graph: image -> conv + SiLU -> conv + ReLU -> conv -> output, and a second output after a conv and a
+    reshape. The first conv with its SiLU and every conv that no other conv follows are named; nothing else."""
+    from onnx import TensorProto, helper
+
+    def conv(name, x, y, cin, cout):
+        w = numpy_helper.from_array(np.full((cout, cin, 1, 1), 0.1, np.float32), f"{name}.w")
+        return helper.make_node("Conv", [x, f"{name}.w"], [y], name=name), w
+
+    nodes, inits = [], []
+    for args in (("c0", "images", "a", 3, 4), ("c1", "s", "b", 4, 4), ("c2", "r", "out", 4, 2),
+                 ("c3", "r", "m", 4, 2)):
+        n, w = conv(*args)
+        nodes.append(n)
+        inits.append(w)
+    nodes[1:1] = [helper.make_node("Sigmoid", ["a"], ["sa"], name="sig"),
+                  helper.make_node("Mul", ["a", "sa"], ["s"], name="mul")]
+    nodes.insert(4, helper.make_node("Relu", ["b"], ["r"], name="relu"))
+    shape = numpy_helper.from_array(np.array([1, -1], np.int64), "shape")
+    nodes.append(helper.make_node("Reshape", ["m", "shape"], ["out2"], name="reshape"))
+    g = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, 8, 8])],
+                          [helper.make_tensor_value_info("out", TensorProto.FLOAT, None),
+                           helper.make_tensor_value_info("out2", TensorProto.FLOAT, None)], inits + [shape])
+    m = helper.make_model(g)
+    assert first_last_convs(m) == ["c0", "sig", "mul", "c2", "c3"]
+    assert decode_tail(m) == ["reshape"]
+
+
+@needs_model
+def test_the_apple_models_first_and_last_convolutions():
+    m = onnx.load(str(MODEL))
+    ends = set(first_last_convs(m))
+    head = {f"/model.22/{b}.{i}/{b}.{i}.2/Conv" for b in ("cv2", "cv3", "cv4") for i in range(3)}
+    assert ends == {"/model.0/conv/Conv", "/model.0/act/Sigmoid", "/model.0/act/Mul",
+                    "/model.22/proto/cv3/conv/Conv"} | head
+    assert not ends & set(decode_tail(m))
+
+
+@needs_model
+def test_static_int8_keeps_both_ends_fp32_and_the_fp32_models_detections(tmp_path):
+    """The default static recipe on the real orchard frame: the first convolution and the last ones before the
+    outputs keep FP32 weights and the class logits are not quantised, every other learnt convolution reads INT8
+    weights; against the FP32 model, at least 98 % of its detections (conf 0.5, box IoU >= 0.5) with mean mask IoU
+    >= 0.9. All convolutions INT8 lost 3 of its 58 detections here (onnxruntime's AVX2 kernel without VNNI)."""
+    from fruittrack.segmentation.onnx_yolo import YoloOnnxSegmenter
+
+    rgb = read_rgb(ORCHARD / "rgb" / "000000.png")
+    cfg = Config().quantize
+    assert cfg.method == "static" and cfg.fp32_first_last
+    out = tmp_path / "int8.onnx"
+    quantize_model(MODEL, out, [rgb], cfg, OnnxConfig())
+    q = onnx.load(str(out))
+    produced_by = {o: n.op_type for n in q.graph.node for o in n.output}
+    floats = {i.name for i in q.graph.initializer if i.data_type == onnx.TensorProto.FLOAT}
+    consumers = {}
+    for n in q.graph.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n.op_type)
+    ends = {n for n in first_last_convs(onnx.load(str(MODEL))) if n.endswith("Conv")}
+    convs = {n.name: n for n in q.graph.node if n.op_type == "Conv" and "dfl" not in n.name}
+    assert ends <= set(convs) and len(convs) > len(ends) + 50
+    for name, node in convs.items():
+        if name in ends:
+            assert node.input[1] in floats, name  # FP32 weights
+        else:
+            assert produced_by.get(node.input[1]) == "DequantizeLinear", name  # INT8 weights
+    for i in range(3):  # the class logits go to the FP32 decode unquantised
+        assert "QuantizeLinear" not in consumers[f"/model.22/cv3.{i}/cv3.{i}.2/Conv_output_0"]
+
+    ref = YoloOnnxSegmenter(MODEL, OnnxConfig())(rgb)
+    det = YoloOnnxSegmenter(out, OnnxConfig())(rgb)
+    found, mask_iou = 0, []
+    for k, box in enumerate(ref.boxes_xyxy):
+        lt = np.maximum(box[:2], det.boxes_xyxy[:, :2])
+        rb = np.minimum(box[2:], det.boxes_xyxy[:, 2:])
+        inter = np.prod(np.clip(rb - lt, 0, None), axis=1)
+        area = lambda x: (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])  # noqa: E731
+        iou = inter / (area(box) + area(det.boxes_xyxy) - inter)
+        j = int(iou.argmax())
+        if iou[j] >= 0.5:
+            found += 1
+            a, b = ref.masks[k], det.masks[j]
+            mask_iou.append(np.count_nonzero(a & b) / np.count_nonzero(a | b))
+    assert len(ref) > 30 and found >= 0.98 * len(ref), (found, len(ref))
+    assert len(det) <= 1.05 * len(ref) and np.mean(mask_iou) >= 0.9, (len(det), np.mean(mask_iou))
 
 
 def _match_rate(a, b) -> tuple[float, float]:

@@ -5,7 +5,10 @@ Two independent speed-ups, each measured against the FP32 model's own prediction
 
 * **INT8** with ``onnxruntime.quantization``: ``static`` (QDQ format, activations calibrated on letterboxed frames
   of the user's own sequence; per-channel weights) or ``dynamic`` (weights only, activations quantised at run
-  time; no calibration frames, but onnxruntime's dynamic conv kernels are slower than FP32 on x86).
+  time; no calibration frames, but onnxruntime's dynamic conv kernels are slower than FP32 on x86). Static keeps
+  FP32 the decode after the last convolutions (:func:`decode_tail`) and, by default, the first convolution and the
+  last one before each output (:func:`first_last_convs`): quantised, those two ends are what pushes the class
+  scores just above the threshold below it.
 * **Input size** (off unless asked for): an Ultralytics export letterboxes every frame into a square, e.g. a 640x480
   frame into 640x640 with 160 grey rows. ``fit_input_to_frames`` rewrites the graph's input to the frames' aspect
   (640x480: a quarter less compute at the same scale); ``min_fruit_px`` additionally scales the input down as long
@@ -144,13 +147,9 @@ class QuantizeReport:
     smallest_fruit_px: float | None
 
 
-def decode_tail(model) -> list[str]:
-    """Names of the nodes that stay FP32: those after the last real convolution on every path to an output.
-
-    A YOLO head concatenates box coordinates in input pixels (0..640) with class probabilities (0..1) into output0;
-    one INT8 scale for both rounds every score to 0 (measured: no detection left). The decode after the
-    convolutions (reshapes, concatenations, the DFL's softmax and fixed expectation convolution, the sigmoid, the
-    anchor arithmetic) is a small share of the time, so it runs in FP32 and the convolutions in INT8."""
+def _conv_structure(model):
+    """The graph's nodes (topological order), whether each is a real (learnt) convolution, whether some path from
+    its outputs passes a real convolution, and whether some path to its inputs does."""
     from onnx import numpy_helper
 
     inits = {i.name: i for i in model.graph.initializer}
@@ -167,15 +166,66 @@ def decode_tail(model) -> list[str]:
     nodes = list(model.graph.node)
     conv = [real_conv(n) for n in nodes]
     consumers: dict[str, list[int]] = {}
+    producer: dict[str, int] = {}
     for k, node in enumerate(nodes):
         for name in node.input:
             consumers.setdefault(name, []).append(k)
-    # Whether some path from a node's outputs passes a real convolution, from the outputs back: ONNX lists the
-    # nodes in topological order, so every consumer of a node is decided before the node itself.
+        for name in node.output:
+            producer[name] = k
+    # ONNX lists the nodes in topological order: every consumer of a node comes after it, every producer before.
     reaches_conv = [False] * len(nodes)
     for k in reversed(range(len(nodes))):
         reaches_conv[k] = any(conv[c] or reaches_conv[c] for out in nodes[k].output for c in consumers.get(out, []))
+    after_conv = [False] * len(nodes)
+    for k in range(len(nodes)):
+        after_conv[k] = any(conv[p] or after_conv[p] for p in (producer.get(i) for i in nodes[k].input)
+                            if p is not None)
+    return nodes, conv, reaches_conv, after_conv, producer
+
+
+def decode_tail(model) -> list[str]:
+    """Names of the nodes that stay FP32: those after the last real convolution on every path to an output.
+
+    A YOLO head concatenates box coordinates in input pixels (0..640) with class probabilities (0..1) into output0;
+    one INT8 scale for both rounds every score to 0 (measured: no detection left). The decode after the
+    convolutions (reshapes, concatenations, the DFL's softmax and fixed expectation convolution, the sigmoid, the
+    anchor arithmetic) is a small share of the time, so it runs in FP32 and the convolutions in INT8."""
+    nodes, conv, reaches_conv, _, _ = _conv_structure(model)
     return [n.name for n, c, r in zip(nodes, conv, reaches_conv) if not c and not r]
+
+
+def first_last_convs(model) -> list[str]:
+    """Names of the convolutions at both ends of the network, kept FP32 by ``QuantizeConfig.fp32_first_last``:
+
+    * the first real convolution on every path from the input (it reads the image, whose quantised values fill the
+      whole 0..255 range), with its activation (the nodes after it, up to the next convolution, that read nothing
+      but its outputs: a SiLU's Sigmoid and Mul);
+    * the last real convolution on every path to an output: the raw class logits that the score threshold reads,
+      the box distributions, the mask coefficients and the prototypes.
+
+    Why: on x86 without VNNI (AVX2 only), onnxruntime's u8 x s8 convolution adds pairs of products in int16
+    (``vpmaddubsw``), which saturates where large activations meet large weights. On the apple YOLOv8n-seg
+    (docs/STATUS.md, session 11) quantising one block at a time, these two ends are where the class score moves
+    most, each sinking its logit by 0.05-0.09 on average (the other 21 blocks: at most 0.03 either way). Run
+    without the integer kernels (onnxruntime's graph optimisation off: dequantise, FP32 convolution, quantise),
+    the same QDQ model has no such bias (orchard frames: the score's mean shift -0.018 -> -0.0003 with the first
+    block alone quantised, -0.021 -> +0.0005 with the score convolutions alone): the kernel's saturation, not the
+    INT8 grid. All INT8, the scores sink by ~0.05 and the detections scored just above the threshold are lost.
+    The two ends hold well under 1 % of the model's multiply-adds."""
+    nodes, conv, reaches_conv, after_conv, producer = _conv_structure(model)
+    inits = {i.name for i in model.graph.initializer}
+    first = {k for k in range(len(nodes)) if conv[k] and not after_conv[k]}
+    group, outs = set(first), {o for k in first for o in nodes[k].output}
+    for k, node in enumerate(nodes):  # the first convolutions' activations
+        if conv[k] or k in group:
+            continue
+        srcs = [i for i in node.input if i and i not in inits and producer.get(i) is not None
+                and nodes[producer[i]].op_type != "Constant"]
+        if srcs and all(i in outs for i in srcs):
+            group.add(k)
+            outs.update(node.output)
+    last = {k for k in range(len(nodes)) if conv[k] and not reaches_conv[k]}
+    return [nodes[k].name for k in sorted(group | last)]
 
 
 class _Calibration:
@@ -258,10 +308,13 @@ def quantize_model(model_path: Path, out: Path, calib_rgb: Iterable[np.ndarray],
             method = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
                       "percentile": CalibrationMethod.Percentile}[cfg.calibration]
 
+            pre_model = onnx.load(str(pre))
+            exclude = decode_tail(pre_model) + (first_last_convs(pre_model) if cfg.fp32_first_last else [])
+
             def write(tmp_out: Path) -> None:
                 quantize_static(str(pre), str(tmp_out), _Calibration(resized.input_name, tensors),
                                 quant_format=QuantFormat.QDQ, per_channel=cfg.per_channel,
-                                nodes_to_exclude=decode_tail(onnx.load(str(pre))),
+                                nodes_to_exclude=exclude,
                                 activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                                 calibrate_method=method)
         _write_atomic(out, write)
