@@ -1,11 +1,14 @@
 """Speed-ups of the ONNX segmenter (issue 19) beside their accuracy against the FP32 model's own predictions.
 
-    .venv/bin/python benchmarks/bench_onnx_speedups.py [--rounds 5] [--sim-frames 24] [--model PATH]
+    .venv/bin/python benchmarks/bench_onnx_speedups.py [--rounds 5] [--sim-frames 24] [--model PATH] [--threads N]
 
 Variants: onnxruntime session options on the FP32 model (graph optimisation level, intra-op threads, spinning,
 IO binding), and the models ``fruittrack quantize`` writes (INT8 dynamic, INT8 static QDQ calibrated on frames of
-the same sequence, the input fitted to the frames' aspect, scaled down from the smallest fruit's size). Two frame
-sets: simulated 640x480 frames (``fruittrack simulate``) and the two real orchard frames (1920x1080).
+the same sequence -- by default with the first and the last convolutions FP32, and for comparison with every
+convolution INT8 (``fp32_first_last: false``) --, the input fitted to the frames' aspect, scaled down from the
+smallest fruit's size). Two frame sets: simulated 640x480 frames (``fruittrack simulate``) and the two real
+orchard frames (1920x1080). ``--threads``: onnxruntime intra-op threads of every variant (default: the
+segmenter's own, ``segmentation.onnx.threads``).
 
 Speed: ms per frame of the whole segmenter call (letterbox, inference, decoding at the image resolution) and of
 the inference alone; the variants take turns frame by frame, and the best of --rounds is reported beside the
@@ -36,9 +39,11 @@ ORCHARD = [SHARED / "data" / "grap_orchard" / s for s in ("t121804", "t123505")]
 MODELS = {
     "fp32": None,
     "int8 dynamic": {"method": "dynamic"},
-    "int8 static": {"method": "static"},
+    "int8 static": {"method": "static"},  # the default: first and last convolutions FP32
+    "int8 static, all convs INT8": {"method": "static", "fp32_first_last": False},
     "fp32 fit": {"method": "none", "fit_input_to_frames": True},
     "int8 static fit": {"method": "static", "fit_input_to_frames": True},
+    "int8 static fit, all convs INT8": {"method": "static", "fit_input_to_frames": True, "fp32_first_last": False},
     "int8 static fit, fruit>=24px": {"method": "static", "fit_input_to_frames": True, "min_fruit_px": 24.0},
 }
 SESSIONS = {  # on the FP32 model: onnxruntime's options (the segmenter's own: all, 2 threads, no spinning)
@@ -81,9 +86,13 @@ class IoBound:
         return getattr(self.sess, k)
 
 
-def build_variants(calib: Path, tmp: Path, model: Path) -> dict:
-    """The segmenters of every variant for the frames of ``calib`` (models quantised on those frames)."""
+def build_variants(calib: Path, tmp: Path, model: Path, threads: int) -> dict:
+    """The segmenters of every variant for the frames of ``calib`` (models quantised on those frames), run with
+    ``threads`` intra-op threads (the "1 thread" variant with one)."""
     from fruittrack.config import Config, OnnxConfig
+
+    ocfg = OnnxConfig()
+    ocfg.threads = threads
     from fruittrack.segmentation.onnx_yolo import YoloOnnxSegmenter
     from fruittrack.segmentation.onnx_yolo.quantize import quantize_sequence
 
@@ -98,10 +107,10 @@ def build_variants(calib: Path, tmp: Path, model: Path) -> dict:
             rep = quantize_sequence(model, calib, path, cfg)
             print(f"  {name}: input {rep.input_hw[1]}x{rep.input_hw[0]}, smallest fruit "
                   f"{rep.smallest_fruit_px or 0:.0f} px", flush=True)
-        out[name] = YoloOnnxSegmenter(path, OnnxConfig())
+        out[name] = YoloOnnxSegmenter(path, ocfg)
     for name, opts in SESSIONS.items():
-        seg = YoloOnnxSegmenter(model, OnnxConfig())
-        sess = session(model, **{k: v for k, v in opts.items() if k != "io_binding"})
+        seg = YoloOnnxSegmenter(model, ocfg)
+        sess = session(model, **{"threads": threads, **{k: v for k, v in opts.items() if k != "io_binding"}})
         seg._session = IoBound(sess) if opts.get("io_binding") else sess  # benchmark only: swap the session
         out[name] = seg
     return out
@@ -219,7 +228,12 @@ def main() -> int:
     ap.add_argument("--model", type=Path, default=MODEL)
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--sim-frames", type=int, default=24)
+    ap.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: the "
+                    "segmenter's own)")
     args = ap.parse_args()
+    from fruittrack.config import OnnxConfig
+
+    threads = OnnxConfig().threads if args.threads is None else args.threads
     if not args.model.is_file() or not all(p.is_dir() for p in ORCHARD):
         print(f"needs {args.model} and {ORCHARD[0].parent} (the shared model and data)", file=sys.stderr)
         return 2
@@ -233,18 +247,21 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name, (calib, frames, gts) in sets.items():
             print(f"{name}: quantising on {calib}", flush=True)
-            segs = build_variants(calib, Path(tmp), args.model)
+            segs = build_variants(calib, Path(tmp), args.model, threads)
             load0 = os.getloadavg()
             res = measure(segs, frames, args.rounds, gts)
             load = (load0[0], os.getloadavg()[0])
             results[name] = {"results": res, "frames": len(frames), "load_average_1min": [round(x, 2) for x in load]}
             md.append(table(name, res, load))
             print(md[-1], flush=True)
-    path = record("onnx_speedups", {"benchmark": "onnx_speedups", "rounds": args.rounds, "sets": results})
+    path = record("onnx_speedups", {"benchmark": "onnx_speedups", "rounds": args.rounds, "threads": threads,
+                                    "sets": results})
     md_path = path.with_suffix(".md")
     cmd = f"benchmarks/bench_onnx_speedups.py --rounds {args.rounds} --sim-frames {args.sim_frames}"
+    cmd += f" --threads {args.threads}" if args.threads is not None else ""
     md_path.write_text(f"## ONNX segmenter speed-ups against FP32 (`{cmd}`, {machine()['cpu']}, "
-                       f"{machine()['date']})\n\n" + "\n\n".join(md) + "\n")
+                       f"{machine()['date']}; onnxruntime intra-op threads {threads})\n\n" + "\n\n".join(md)
+                       + "\n")
     print(f"recorded in {path} and {md_path}")
     return 0
 

@@ -124,9 +124,10 @@ class QuantizeConfig:
     # static: keep FP32 the first convolution (it reads the image) and the last one before each output (the class
     # logits the score threshold reads, box distributions, mask coefficients, prototypes); quantize.py
     # first_last_convs. On x86 without VNNI (AVX2), onnxruntime's u8 x s8 kernel sums pairs of products in int16,
-    # which saturates in exactly these two layers: the class scores sink by ~0.05 and the detections just above
-    # conf 0.5 are lost (recall against FP32 95.0 / 95.1 %, orchard / simulated, all convolutions INT8; 100 / 100 %
-    # with this). Well under 1 % of the multiply-adds, ~0-3 % slower (session 11, results/onnx_speedups.md).
+    # which saturates in exactly these two layers: the class scores sink by 0.02-0.05 and the detections just
+    # above conf 0.5 are lost (recall against FP32 95.0 / 95.1 %, orchard / simulated, all convolutions INT8;
+    # 100 / 100 % with this). 2.5 % of the multiply-adds, 1-2 % slower (docs/STATUS.md session 11,
+    # benchmarks/results/int8_sensitivity.md).
     fp32_first_last: bool = True
     # Off by default (the written model sees what the FP32 model sees). true: the input takes the frames' aspect
     # at the model's scale (640x480 frames: 640x480 instead of 640x640, no letterbox pad).

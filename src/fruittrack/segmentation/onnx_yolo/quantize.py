@@ -206,12 +206,12 @@ def first_last_convs(model) -> list[str]:
     Why: on x86 without VNNI (AVX2 only), onnxruntime's u8 x s8 convolution adds pairs of products in int16
     (``vpmaddubsw``), which saturates where large activations meet large weights. On the apple YOLOv8n-seg
     (docs/STATUS.md, session 11) quantising one block at a time, these two ends are where the class score moves
-    most, each sinking its logit by 0.05-0.09 on average (the other 21 blocks: at most 0.03 either way). Run
+    most, each sinking its logit by 0.05-0.09 on average (the other 21 blocks: 0.031 at most, either way). Run
     without the integer kernels (onnxruntime's graph optimisation off: dequantise, FP32 convolution, quantise),
-    the same QDQ model has no such bias (orchard frames: the score's mean shift -0.018 -> -0.0003 with the first
-    block alone quantised, -0.021 -> +0.0005 with the score convolutions alone): the kernel's saturation, not the
-    INT8 grid. All INT8, the scores sink by ~0.05 and the detections scored just above the threshold are lost.
-    The two ends hold well under 1 % of the model's multiply-adds."""
+    the same QDQ model moves it by under 0.01 at these two ends and the same as with them everywhere else: the
+    kernel's saturation, not the INT8 grid (benchmarks/int8_sensitivity.py). All INT8, the scores sink by
+    0.02-0.05 and the detections scored just above the threshold are lost. The two ends hold 2.5 % of the
+    model's multiply-adds (at 640x640; measured 1-2 % slower than all-INT8)."""
     nodes, conv, reaches_conv, after_conv, producer = _conv_structure(model)
     inits = {i.name for i in model.graph.initializer}
     first = {k for k in range(len(nodes)) if conv[k] and not after_conv[k]}
