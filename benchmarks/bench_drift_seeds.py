@@ -1,7 +1,8 @@
 """Map drift over simulated rows *and* over the odometry's own random seed: how much of a row's drift is the row.
 
     .venv/bin/python benchmarks/bench_drift_seeds.py [--scenes 10] [--regime easy] [--scene random]
-        [--odometry-seeds 0 1 2] [--row-length-m 6] [--jobs 2] [--variant NAME SECTION.KEY=VALUE ...] [--tag T]
+        [--odometry-seeds 0 1 2] [--row-length-m 6] [--jobs 2] [--variant NAME SECTION.KEY=VALUE ...]
+        [--skip-default] [--tag T]
 
 The odometry draws one random point per voxel (``odometry`` ``Tuning.voxel_sample``, seeded by the config's
 ``seed``). A different seed is as good a run as the default one, so the spread of a row's drift over seeds is the
@@ -11,7 +12,8 @@ runs ``fruittrack map`` on session 0 with GT masks and the scene's fruit gate, t
 its ``--set`` items; the default configuration is the variant ``default``), and reports per scene the drift of
 every seed (end-point drift, % of the path, ``evaluate_trajectory``), and per variant the mean, the 90th
 percentile and the worst over all (scene, seed) runs, the number of runs above 1 %, and the worst scene's mean over
-seeds. Writes ``benchmarks/results/drift_seeds<tag>.md`` / ``.json`` (with the machine).
+seeds. Writes ``benchmarks/results/drift_seeds<tag>.md`` / ``.json`` (with the machine). The session-11 figures
+were taken with ``OPENBLAS_NUM_THREADS=1`` (the BLAS thread count is part of what a run's rounding depends on).
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ def run_one(job: dict) -> dict:
     sim = Path(job["sim"])
     gate = json.loads((sim / "scene.json").read_text())["depth_gate"]
     out = BASE / "drift_runs" / f"{sim.name}_{job['variant']}{job['tag']}_o{job['odometry_seed']}"
-    sets = [f"dataset.depth_min_m={gate['suggested_depth_min_m']}", f"dataset.depth_max_m={gate['suggested_depth_max_m']}",
-            f"seed={job['odometry_seed']}", *job["sets"]]
+    sets = [f"dataset.depth_min_m={gate['suggested_depth_min_m']}",
+            f"dataset.depth_max_m={gate['suggested_depth_max_m']}", f"seed={job['odometry_seed']}", *job["sets"]]
     code, err, secs = _cli(["map", str(sim / "session_0"), "--out", str(out), "--segmenter", "masks", "--overwrite",
                             *[a for s in sets for a in ("--set", s)]])
     drift = _drift(sim / "session_0", out) if code == 0 else None
@@ -75,11 +77,12 @@ def main(argv=None) -> int:
     t0 = time.time()
     sims = {s: simulate_scene(a.scene, s, a.regime, a.row_length_m, None)[0] for s in seeds}
     jobs = [{"label": f"{a.regime}_{a.scene}_s{s}", "sim": str(sims[s]), "variant": name, "sets": sets,
-             "odometry_seed": o, "tag": a.tag} for name, sets in variants.items() for s in seeds for o in a.odometry_seeds]
+             "odometry_seed": o, "tag": a.tag}
+            for name, sets in variants.items() for s in seeds for o in a.odometry_seeds]
     with ProcessPoolExecutor(a.jobs) as ex:
         runs = list(ex.map(run_one, jobs))
     res = {"machine": machine(), "args": vars(a), "minutes": round((time.time() - t0) / 60, 1), "variants": {}}
-    lines = [f"# Map drift over scenes and odometry seeds (`benchmarks/bench_drift_seeds.py`)", "",
+    lines = ["# Map drift over scenes and odometry seeds (`benchmarks/bench_drift_seeds.py`)", "",
              f"{len(seeds)} `{a.scene}` scenes ({a.regime}, {a.row_length_m:g} m rows), odometry seeds "
              f"{a.odometry_seeds}, GT masks, the scene's fruit gate. {res['machine'].get('cpu', '')}, "
              f"{res['minutes']} min.", ""]
