@@ -200,7 +200,9 @@ class OdometryConfig:
     # shows as parallax between near and far structure, and within 0.4-1.0 m of a row the scene is nearly one
     # surface, so a sideways translation and a small turn look alike (2.0 m against 1.0 m on simulated rows:
     # docs/defaults.md). Set it to where the sensor still measures static structure (next row, floor, pipes) to
-    # ~1-2 cm; set it to dataset.depth_max_m for a close-up scene with nothing static behind it. What the ICP
+    # ~1-2 cm, clear of a structure rather than through it (a next row at 3.18 m with this at 3.0 m and 2 cm voxels:
+    # 5.9-6.3 % drift on every seed; docs/defaults.md, session 11); set it to dataset.depth_max_m for a close-up
+    # scene with nothing static behind it. What the ICP
     # registers beyond the fruit gate is saved with the map (map.npz far_points): `associate` registers against it;
     # on a reference without it (older outputs, or this set to the fruit gate) `associate` uses the fruit gate only,
     # as current points without a reference counterpart would lock in the start offset.
