@@ -99,11 +99,14 @@ def acceptance(seeds: list, tum_too: bool = True, row_length_m: float = 2.0) -> 
 def markdown(rows: list, speed_row: dict | None, mach: dict | None = None) -> str:
     mach = mach or machine()
     seeds = " ".join(str(s) for s in sorted({r["seed"] for r in rows if r.get("seed") is not None}))
+    lengths = ", ".join(f"{v:g}" for v in sorted({r.get("row_length_m", 2.0) for r in rows
+                                                  if r.get("seed") is not None}))
     lines = ["# track-video (colour only): acceptance experiment", "",
              f"Command: `nice -n 10 .venv/bin/python benchmarks/bench_track_video.py --acceptance --seeds {seeds}` "
              f"(commit {mach.get('commit', '?')}, {mach.get('date', '?')}), then `--report` for this file.", "",
              f"Machine: {mach['cpu']}, {mach['cores']} cores (shared with other jobs; load average "
-             f"{os.getloadavg()[0]:.1f} when written). Simulated rows: 2 m, 150 frames, 640x480, seeds as listed. "
+             f"{os.getloadavg()[0]:.1f} when written). Simulated rows: {lengths} m (150 frames per 2 m), 640x480, "
+             "seeds as listed. "
              "Table 2 of the CoTracker fruit-tracking paper (MOrangeT oranges, YOLOv5 boxes): HOTA 47.5 on average, "
              "count error 11.3 % (all sequences).", "",
              "| row | boxes | method | HOTA | DetA | AssA | IDF1 | count (pred/GT) | count error | ATE / path |",
