@@ -48,7 +48,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import AlignmentError, AmbiguousAlignmentError
-from .geometry import invert, pose_difference, transform
+from .geometry import invert, pose_difference, project, transform
 
 log = logging.getLogger(__name__)
 
@@ -564,8 +564,7 @@ def free_space_consistency(views: DepthViews, points_ref: np.ndarray, T_ref_from
         z = p[:, 2]
         k = (z > views.depth_min_m) & (z < views.depth_max_m)
         p, z = p[k], z[k]
-        u = np.floor((K[0, 0] * p[:, 0] / z + K[0, 2]) / s + 0.5).astype(np.int64)
-        v = np.floor((K[1, 1] * p[:, 1] / z + K[1, 2]) / s + 0.5).astype(np.int64)
+        u, v = np.floor(project(p, K) / s + 0.5).astype(np.int64).T  # the nearest pixel of the strided image
         k = (u >= 0) & (u < w) & (v >= 0) & (v < h)
         d, z = D[v[k], u[k]], z[k]
         margin = tolerance_m + 3.0 * (views.noise_base_m + views.noise_quadratic_per_m * z ** 2)
